@@ -1,0 +1,364 @@
+"""Procedural 4D scenes with known motion: bend, limb, twist, touching.
+
+Each scene is a closed, outward-wound tube mesh (fixed topology) inside a sphere of radius
+0.5 at frame 0, plus an analytic deformation field. The field is given by its local rigid
+part: for a rest-pose point p and normalised time tau in [0, 1] it returns (R, t) with
+``deformed = R @ p + t``. The vertices of every frame are exactly that field applied to the
+rest vertices (evaluated in float64, returned as float32), so ``transform_at`` and
+``verts_at`` agree by construction and tau = 0 is the rest pose.
+
+All motion lies in the XY plane (or about the Y axis for the twist), so the reference
+camera (azimuth 0, on +Z) sees it. The seed only changes colours (hue, band phase) and
+the motion amplitude by at most +-5 %; the same seed gives identical output.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import ClassVar
+
+import numpy as np
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from pipeline.conventions import frame_times
+from pipeline.structures import TriMesh
+from pipeline.synthetic.errors import SyntheticError
+from pipeline.synthetic.primitives import (
+    TubeMesh,
+    banded_colors,
+    capsule_along_y,
+    split_ring_xy,
+)
+
+SCENES: tuple[str, ...] = ("bend", "limb", "twist", "touching")
+
+
+def ease(tau: float) -> float:
+    """Smooth 0 -> 1 over tau in [0, 1] with zero velocity at both ends (exact at 0 and 1)."""
+    return 0.5 - 0.5 * math.cos(math.pi * tau)
+
+
+def smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def rot_z(angle: np.ndarray) -> np.ndarray:
+    """Rotations about +Z (counter-clockwise seen from +Z), [M] -> [M, 3, 3]."""
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros(angle.shape + (3, 3))
+    R[..., 0, 0], R[..., 0, 1] = c, -s
+    R[..., 1, 0], R[..., 1, 1] = s, c
+    R[..., 2, 2] = 1.0
+    return R
+
+
+def rot_y(angle: np.ndarray) -> np.ndarray:
+    """Rotations about +Y (right-handed), [M] -> [M, 3, 3]."""
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros(angle.shape + (3, 3))
+    R[..., 0, 0], R[..., 0, 2] = c, s
+    R[..., 2, 0], R[..., 2, 2] = -s, c
+    R[..., 1, 1] = 1.0
+    return R
+
+
+def _check_tau(tau: float) -> float:
+    if isinstance(tau, Tensor):
+        if tau.numel() != 1:
+            raise SyntheticError(f"tau must be a scalar, got a tensor of shape {tuple(tau.shape)}")
+        tau = float(tau)
+    if isinstance(tau, bool) or not isinstance(tau, int | float | np.floating | np.integer):
+        raise SyntheticError(f"tau must be a float in [0, 1], got {type(tau).__name__}")
+    tau = float(tau)
+    if not (0.0 <= tau <= 1.0):
+        raise SyntheticError(f"tau must be in [0, 1], got {tau!r}")
+    return tau
+
+
+def _as_points64(points) -> np.ndarray:
+    if isinstance(points, Tensor):
+        p = points.detach().cpu().to(torch.float64).numpy()
+    elif isinstance(points, np.ndarray):
+        p = points.astype(np.float64, copy=False)
+    else:
+        raise SyntheticError(
+            f"points must be a torch.Tensor or numpy array, got {type(points).__name__}"
+        )
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise SyntheticError(f"points must have shape (M, 3), got {tuple(p.shape)}")
+    if not np.isfinite(p).all():
+        raise SyntheticError("points contains NaN or infinite values")
+    return p
+
+
+class SyntheticScene(ABC):
+    """A mesh with fixed topology and a known deformation over tau in [0, 1].
+
+    Attributes: ``name``, ``seed``, ``rest_mesh`` (TriMesh, float32 verts, int64 faces,
+    float32 vert_colors), ``landmarks`` (named vertex ids, e.g. the tips), ``amplitude``
+    (the seed's motion scale, 1 +- 0.05).
+    """
+
+    name: ClassVar[str]
+    summary: ClassVar[str]  # what the scene tests, one line
+    _salt: ClassVar[int]
+
+    def __init__(self, seed: int = 0) -> None:
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise SyntheticError(f"seed must be a non-negative integer, got {seed!r}")
+        self.seed = int(seed)
+        rng = np.random.default_rng([self.seed, self._salt])
+        self.amplitude = float(1.0 + rng.uniform(-0.05, 0.05))
+        self._hue0 = float(rng.uniform(0.0, 1.0))
+        self._phase = float(rng.uniform(0.0, 1.0))
+        tube, colors = self._build()
+        verts32 = torch.from_numpy(tube.verts.astype(np.float32))
+        self._rest64 = verts32.numpy().astype(np.float64)  # the field acts on the float32 rest
+        self.rest_mesh = TriMesh(
+            verts32,
+            torch.from_numpy(tube.faces.astype(np.int64)),
+            torch.from_numpy(colors.astype(np.float32)),
+        )
+        self.landmarks: dict[str, int] = self._landmarks(tube)
+
+    # --- what a scene defines -------------------------------------------------------
+    @abstractmethod
+    def _build(self) -> tuple[TubeMesh, np.ndarray]:
+        """The rest mesh and its colours [V, 3]."""
+
+    @abstractmethod
+    def _field(self, p: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+        """float64 rest points [M, 3] -> (R [M, 3, 3], t [M, 3])."""
+
+    def _landmarks(self, tube: TubeMesh) -> dict[str, int]:
+        return {"bottom": tube.first_pole, "top": tube.last_pole}
+
+    def _colors(self, tube: TubeMesh, hue_span: float, n_bands: int, n_sectors: int):
+        return banded_colors(
+            tube.s,
+            tube.phi,
+            hue0=self._hue0,
+            hue_span=hue_span,
+            n_bands=n_bands,
+            n_sectors=n_sectors,
+            phase=self._phase,
+        )
+
+    # --- public API -----------------------------------------------------------------
+    @property
+    def n_verts(self) -> int:
+        return self.rest_mesh.n_verts
+
+    def transform_at(
+        self, points: Float[Tensor, "M 3"], tau: float
+    ) -> tuple[Float[Tensor, "M 3 3"], Float[Tensor, "M 3"]]:
+        """Local rigid part of the deformation at rest-pose points: deformed = R @ p + t."""
+        p = _as_points64(points)
+        tau = _check_tau(tau)
+        R, t = self._field(p, tau)
+        return torch.from_numpy(R.astype(np.float32)), torch.from_numpy(t.astype(np.float32))
+
+    def verts_at(self, tau: float) -> Float[Tensor, "V 3"]:
+        """Vertices at time tau (float32 [V, 3]); tau = 0 gives the rest vertices exactly."""
+        tau = _check_tau(tau)
+        R, t = self._field(self._rest64, tau)
+        v = np.einsum("mij,mj->mi", R, self._rest64) + t
+        return torch.from_numpy(v.astype(np.float32))
+
+    def frames(self, n_frames: int) -> Float[Tensor, "T V 3"]:
+        """Vertices of T frames at tau_i = i / (T - 1)."""
+        if isinstance(n_frames, bool) or not isinstance(n_frames, int) or n_frames < 1:
+            raise SyntheticError(f"n_frames must be a positive integer, got {n_frames!r}")
+        return torch.stack([self.verts_at(float(tau)) for tau in frame_times(n_frames)])
+
+    def mesh_at(self, tau: float) -> TriMesh:
+        return self.rest_mesh.with_verts(self.verts_at(tau))
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(seed={self.seed}, V={self.rest_mesh.n_verts}, "
+            f"F={self.rest_mesh.n_faces})"
+        )
+
+
+class BendScene(SyntheticScene):
+    """A capsule on the Y axis bending smoothly into a circular arc in the XY plane.
+
+    The centre slice stays fixed; the curvature grows to ``max_bend`` radians end to end
+    (150 deg x amplitude). Every cross-section moves rigidly: its rotation about Z is
+    -kappa * y, so the local rotation varies continuously along the whole length.
+    """
+
+    name = "bend"
+    summary = "smooth non-rigid bend: rotation varies continuously along the length"
+    _salt = 1
+    radius = 0.1
+    half_length = 0.35  # body; caps add ``radius`` at each end
+
+    def _build(self):
+        tube = capsule_along_y(self.half_length, self.radius, self.radius, self.radius, 40, 50, 8)
+        return tube, self._colors(tube, hue_span=0.55, n_bands=10, n_sectors=6)
+
+    @property
+    def max_bend(self) -> float:
+        return math.radians(150.0) * self.amplitude
+
+    def curvature(self, tau: float) -> float:
+        length = 2 * (self.half_length + self.radius)
+        return self.max_bend * ease(tau) / length
+
+    def _field(self, p, tau):
+        k = self.curvature(tau)
+        s = p[:, 1]
+        R = rot_z(-k * s)
+        if k == 0.0:
+            c = np.stack([np.zeros_like(s), s, np.zeros_like(s)], 1)
+        else:
+            c = np.stack([2.0 * np.sin(0.5 * k * s) ** 2 / k, np.sin(k * s) / k, 0 * s], 1)
+        t = c - R[:, :, 1] * s[:, None]  # c(s) - R @ (0, s, 0)
+        return R, t
+
+
+class LimbScene(SyntheticScene):
+    """Two rigid capsule segments with an elbow at y = 0 bending up to 90 deg (x amplitude).
+
+    The lower segment (y < -blend) is fixed, the upper (y > blend) rotates rigidly about the
+    pivot (-radius, 0, 0) on the inner side of the joint; inside the blend zone the angle
+    follows a smoothstep of y, so the skin stretches over the outside of the elbow and never
+    folds on the inside.
+    """
+
+    name = "limb"
+    summary = "articulated limb: two rigid parts and a narrow blend zone at the joint"
+    _salt = 2
+    radius = 0.09
+    half_length = 0.36
+    blend = 0.1  # half-width of the blend zone along y
+
+    def _build(self):
+        tube = capsule_along_y(self.half_length, self.radius, self.radius, self.radius, 40, 50, 8)
+        return tube, self._colors(tube, hue_span=0.45, n_bands=8, n_sectors=6)
+
+    @property
+    def pivot(self) -> np.ndarray:
+        return np.array([-self.radius, 0.0, 0.0])
+
+    def joint_angle(self, tau: float) -> float:
+        """Angle of the upper segment about +Z (positive: the tip moves towards -X)."""
+        return math.radians(90.0) * self.amplitude * ease(tau)
+
+    def _field(self, p, tau):
+        w = smoothstep((p[:, 1] + self.blend) / (2 * self.blend))
+        R = rot_z(w * self.joint_angle(tau))
+        P = self.pivot
+        return R, P[None] - R @ P
+
+
+class TwistScene(SyntheticScene):
+    """A flat rounded bar on the Y axis twisting about Y, up to 180 deg end to end.
+
+    The bottom end (y <= -half_length) stays fixed; the angle grows linearly along the body
+    to ``max_twist`` (pi x amplitude) at the top end, and the caps turn rigidly with their
+    ends. Linear blend skinning collapses such a twist into a candy wrapper.
+    """
+
+    name = "twist"
+    summary = "twist about an axis (180 deg): linear blend skinning collapses, DQS does not"
+    _salt = 3
+    half_x = 0.16
+    half_z = 0.07
+    half_length = 0.36
+    cap_length = 0.07
+
+    def _build(self):
+        tube = capsule_along_y(
+            self.half_length, self.cap_length, self.half_x, self.half_z, 40, 56, 6, exponent=4.0
+        )
+        return tube, self._colors(tube, hue_span=0.6, n_bands=9, n_sectors=8)
+
+    @property
+    def max_twist(self) -> float:
+        return math.pi * self.amplitude
+
+    def twist_angle(self, y: np.ndarray | float, tau: float) -> np.ndarray:
+        """Rotation angle about +Y at height y (rest pose) and time tau."""
+        u = np.clip(
+            (np.asarray(y, dtype=np.float64) + self.half_length) / (2 * self.half_length), 0, 1
+        )
+        return self.max_twist * ease(_check_tau(tau)) * u
+
+    def _field(self, p, tau):
+        return rot_y(self.twist_angle(p[:, 1], tau)), np.zeros_like(p)
+
+
+class TouchingScene(SyntheticScene):
+    """A "C" (split ring) whose two arm tips are a small gap apart at the top.
+
+    The tips are ~0.02 apart in space (2.5 % of the object's size) but ~1.7 apart along
+    the surface, so Euclidean neighbours tie together parts that move differently. The
+    bottom of the ring is fixed; each arm rotates outward (opening the gap) about a hinge
+    on the centreline at ring angle +-50 deg, blended in over ring angles 30..70 deg:
+    the right arm by 30 deg x ease(tau), the left by 18 deg x sin(pi tau) (out and back).
+    """
+
+    name = "touching"
+    summary = "two parts nearly touch: Euclidean neighbours are wrong, geodesic ones right"
+    _salt = 4
+    ring_radius = 0.33
+    tube_radius = 0.075
+    target_gap = 0.02
+    blend_deg = (30.0, 70.0)
+
+    @property
+    def gap_angle(self) -> float:
+        return math.asin((self.target_gap + 2 * self.tube_radius) / (2 * self.ring_radius))
+
+    @property
+    def gap(self) -> float:
+        """Analytic rest gap between the two tip hemispheres (the mesh is inscribed)."""
+        return 2 * self.ring_radius * math.sin(self.gap_angle) - 2 * self.tube_radius
+
+    def _build(self):
+        tube = split_ring_xy(self.ring_radius, self.tube_radius, self.gap_angle, 32, 100, 7)
+        return tube, self._colors(tube, hue_span=0.8, n_bands=14, n_sectors=6)
+
+    def _landmarks(self, tube):
+        return {"tip_left": tube.first_pole, "tip_right": tube.last_pole}
+
+    def arm_angles(self, tau: float) -> tuple[float, float]:
+        """Opening angles (left, right) in radians; positive opens the gap."""
+        a = math.radians(30.0) * self.amplitude
+        return 0.6 * a * math.sin(math.pi * tau), a * ease(tau)
+
+    def hinge(self, side: int) -> np.ndarray:
+        """Hinge point of the right (side = +1) or left (side = -1) arm."""
+        psi = math.radians(0.5 * sum(self.blend_deg))
+        return self.ring_radius * np.array([side * math.sin(psi), -math.cos(psi), 0.0])
+
+    def _field(self, p, tau):
+        psi = np.arctan2(p[:, 0], -p[:, 1])  # 0 at the bottom, > 0 towards +X
+        lo, hi = (math.radians(d) for d in self.blend_deg)
+        w = smoothstep((np.abs(psi) - lo) / (hi - lo))
+        left, right = self.arm_angles(tau)
+        right_side = psi >= 0
+        # opening: the right arm turns clockwise about +Z, the left counter-clockwise
+        angle = np.where(right_side, -right * w, left * w)
+        R = rot_z(angle)
+        h = np.where(right_side[:, None], self.hinge(+1)[None], self.hinge(-1)[None])
+        return R, h - np.einsum("mij,mj->mi", R, h)
+
+
+_REGISTRY: dict[str, type[SyntheticScene]] = {
+    cls.name: cls for cls in (BendScene, LimbScene, TwistScene, TouchingScene)
+}
+
+
+def get_scene(name: str, seed: int = 0) -> SyntheticScene:
+    """The scene called ``name`` (one of SCENES) for ``seed``."""
+    if name not in _REGISTRY:
+        raise SyntheticError(f"unknown scene {name!r}; choose one of {', '.join(SCENES)}")
+    return _REGISTRY[name](seed)

@@ -1,0 +1,283 @@
+"""Synthetic scenes: closed outward meshes, exact rest pose, analytic motion."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.sparse
+import scipy.sparse.csgraph
+import torch
+import trimesh
+
+from pipeline.cli.synth import SCENE_NAMES
+from pipeline.conventions import frame_times
+from pipeline.synthetic import (
+    SCENES,
+    BendScene,
+    LimbScene,
+    SyntheticError,
+    SyntheticScene,
+    TouchingScene,
+    TwistScene,
+    get_scene,
+)
+from pipeline.synthetic.primitives import signed_volume
+
+TAUS = (0.0, 0.25, 0.5, 0.8, 1.0)
+
+
+def _winding_number(verts: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Generalised winding number (sum of signed solid angles / 4 pi) of points [M, 3]."""
+    a, b, c = (verts[faces[:, k]][None] - points[:, None] for k in range(3))  # [M, F, 3]
+    la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+    det = np.einsum("mfi,mfi->mf", a, np.cross(b, c))
+    dot = lambda x, y: np.einsum("mfi,mfi->mf", x, y)  # noqa: E731
+    denom = la * lb * lc + dot(a, b) * lc + dot(a, c) * lb + dot(b, c) * la
+    return 2 * np.arctan2(det, denom).sum(1) / (4 * np.pi)
+
+
+@pytest.fixture(scope="module", params=SCENES)
+def scene(request) -> SyntheticScene:
+    return get_scene(request.param, seed=0)
+
+
+def test_scene_names_match_cli():
+    assert SCENES == ("bend", "limb", "twist", "touching")
+    assert SCENE_NAMES == SCENES
+
+
+def test_mesh_is_closed_outward_and_bounded(scene):
+    m = scene.rest_mesh
+    assert m.verts.dtype == torch.float32 and m.faces.dtype == torch.int64
+    assert m.vert_colors is not None and m.vert_colors.dtype == torch.float32
+    assert 500 <= m.n_verts <= 4000
+    v, f = m.verts.numpy().astype(np.float64), m.faces.numpy()
+    tm = trimesh.Trimesh(v, f, process=False)
+    assert tm.is_watertight and tm.is_winding_consistent
+    assert tm.euler_number == 2  # one closed genus-0 surface
+    assert signed_volume(v, f) > 0.01  # outward (CCW) faces
+    # locally too: just behind a face is inside (winding number 1), just in front outside
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(f), 150, replace=False)
+    a, b, c = (v[f[pick, k]] for k in range(3))
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    centre = (a + b + c) / 3
+    np.testing.assert_allclose(_winding_number(v, f, centre - 1e-3 * n), 1.0, atol=1e-3)
+    np.testing.assert_allclose(_winding_number(v, f, centre + 1e-3 * n), 0.0, atol=1e-3)
+    r = np.linalg.norm(v, axis=1)
+    assert r.max() <= 0.5 + 1e-6
+    assert r.max() >= 0.35  # uses the unit sphere budget, not a speck
+    for tau in TAUS:  # stays closed and outward while moving
+        vt = scene.verts_at(tau).numpy().astype(np.float64)
+        assert signed_volume(vt, f) > 0.5 * signed_volume(v, f)
+
+
+def test_rest_pose_and_transform_agree(scene):
+    rest = scene.rest_mesh.verts
+    assert torch.equal(scene.verts_at(0.0), rest)
+    for tau in TAUS:
+        R, t = scene.transform_at(rest, tau)
+        assert R.shape == (rest.shape[0], 3, 3) and t.shape == rest.shape
+        assert R.dtype == torch.float32 and t.dtype == torch.float32
+        moved = torch.einsum("mij,mj->mi", R, rest) + t
+        assert (moved - scene.verts_at(tau)).abs().max() < 1e-5
+        eye = torch.eye(3).expand_as(R)
+        assert (R @ R.transpose(1, 2) - eye).abs().max() < 1e-5
+        assert (torch.linalg.det(R) - 1).abs().max() < 1e-5
+
+
+def test_frames_follow_tau(scene):
+    fr = scene.frames(5)
+    assert fr.shape == (5, scene.n_verts, 3) and fr.dtype == torch.float32
+    for i, tau in enumerate(frame_times(5)):
+        assert torch.equal(fr[i], scene.verts_at(float(tau)))
+    assert torch.equal(scene.frames(1)[0], scene.rest_mesh.verts)
+
+
+def test_motion_is_visible_in_the_image_plane(scene):
+    d = scene.verts_at(1.0) - scene.rest_mesh.verts
+    assert d[:, :2].norm(dim=1).max() > 0.12  # XY: the reference camera's image plane
+    mid = scene.verts_at(0.5) - scene.rest_mesh.verts
+    assert mid.norm(dim=1).max() > 0.05
+
+
+def test_deformation_does_not_fold(scene):
+    """det of the field's Jacobian (central differences) stays well above 0 at vertices."""
+    p = scene.rest_mesh.verts[::7].to(torch.float64)
+    h = 1e-3
+
+    def f(q):
+        R, t = scene.transform_at(q, 1.0)
+        return (torch.einsum("mij,mj->mi", R.double(), q) + t.double()).double()
+
+    J = torch.stack(
+        [(f(p + h * e) - f(p - h * e)) / (2 * h) for e in torch.eye(3, dtype=torch.float64)],
+        dim=-1,
+    )
+    det = torch.linalg.det(J)
+    assert det.min() > 0.3
+    assert det.max() < 6.0
+
+
+def test_seed_changes_only_small_things():
+    a, b, c = get_scene("bend", 0), get_scene("bend", 0), get_scene("bend", 1)
+    assert torch.equal(a.rest_mesh.verts, b.rest_mesh.verts)
+    assert torch.equal(a.rest_mesh.vert_colors, b.rest_mesh.vert_colors)
+    assert torch.equal(a.verts_at(0.7), b.verts_at(0.7))
+    assert torch.equal(a.rest_mesh.verts, c.rest_mesh.verts)  # same geometry
+    assert not torch.equal(a.rest_mesh.vert_colors, c.rest_mesh.vert_colors)
+    for name in SCENES:
+        for seed in range(5):
+            assert 0.95 <= get_scene(name, seed).amplitude <= 1.05
+
+
+def test_colors_are_textured(scene):
+    c = scene.rest_mesh.vert_colors
+    assert c.min() >= 0 and c.max() <= 1
+    assert (c.std(0) > 0.08).all()  # colourful across the object
+    # texture: neighbouring vertices differ (bands), not just one smooth gradient
+    e = scene.rest_mesh.faces[:, :2]
+    jumps = (c[e[:, 0]] - c[e[:, 1]]).abs().sum(1)
+    assert (jumps > 0.15).float().mean() > 0.05
+
+
+def _ring_angle(rest: np.ndarray, moved: np.ndarray) -> np.ndarray:
+    """Rotation angle about +Y from rest to moved, per point (XZ plane)."""
+    a = np.arctan2(rest[:, 0], rest[:, 2])
+    b = np.arctan2(moved[:, 0], moved[:, 2])
+    return np.angle(np.exp(1j * (b - a)))
+
+
+def test_twist_angle_matches_analytic_at_the_ends():
+    sc = get_scene("twist", seed=0)
+    assert isinstance(sc, TwistScene)
+    rest = sc.rest_mesh.verts.numpy().astype(np.float64)
+    y = rest[:, 1]
+    top = np.abs(y - sc.half_length) < 1e-6
+    bottom = np.abs(y + sc.half_length) < 1e-6
+    assert top.sum() == bottom.sum() == 40
+    assert math.radians(170) < sc.max_twist < math.radians(190)
+    for tau, expect in ((0.5, 0.5 * sc.max_twist), (1.0, sc.max_twist)):
+        moved = sc.verts_at(tau).numpy().astype(np.float64)
+        ang_top = _ring_angle(rest[top], moved[top])  # wrapped to (-pi, pi]
+        assert np.abs(np.exp(1j * ang_top) - np.exp(1j * expect)).max() < 1e-5
+        np.testing.assert_allclose(_ring_angle(rest[bottom], moved[bottom]), 0.0, atol=1e-6)
+        # cross-sections keep their height and shape (a pure rotation about Y)
+        np.testing.assert_allclose(moved[:, 1], rest[:, 1], atol=1e-6)
+        np.testing.assert_allclose(
+            np.linalg.norm(moved[:, [0, 2]], axis=1),
+            np.linalg.norm(rest[:, [0, 2]], axis=1),
+            atol=1e-6,
+        )
+    # transform_at anywhere on the axis: R is the rotation about Y by the local angle
+    q = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.36, 0.0], [0.3, -0.5, 0.1]])
+    R, t = sc.transform_at(q, 1.0)
+    for k, yk in enumerate([0.0, 0.36, -0.5]):
+        a = float(sc.twist_angle(yk, 1.0))
+        ref = torch.tensor(
+            [[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]]
+        )
+        assert torch.allclose(R[k], ref, atol=1e-6)
+    assert t.abs().max() == 0
+    np.testing.assert_allclose(float(sc.twist_angle(0.0, 1.0)), 0.5 * sc.max_twist)
+
+
+def _edge_graph(verts: np.ndarray, faces: np.ndarray) -> scipy.sparse.csr_matrix:
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    w = np.linalg.norm(verts[e[:, 0]] - verts[e[:, 1]], axis=1)
+    n = verts.shape[0]
+    return scipy.sparse.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+
+
+def test_touching_gap_is_small_in_space_but_large_on_the_surface():
+    sc = get_scene("touching", seed=0)
+    assert isinstance(sc, TouchingScene)
+    v = sc.rest_mesh.verts.numpy().astype(np.float64)
+    f = sc.rest_mesh.faces.numpy()
+    size = float(np.linalg.norm(v.max(0) - v.min(0), ord=np.inf))  # largest extent
+    assert 0.75 < size <= 1.0
+    left = (v[:, 0] < 0) & (v[:, 1] > 0.2)
+    right = (v[:, 0] > 0) & (v[:, 1] > 0.2)
+    d = np.linalg.norm(v[left][:, None] - v[right][None], axis=2)
+    gap = d.min()
+    assert sc.gap == pytest.approx(0.02, abs=1e-9)
+    assert sc.gap <= gap < 0.05 * size  # the mesh is inscribed in the analytic surface
+    assert gap < sc.gap + 0.01
+    geo = scipy.sparse.csgraph.dijkstra(
+        _edge_graph(v, f), directed=False, indices=[sc.landmarks["tip_left"]]
+    )[0]
+    i, j = np.unravel_index(np.argmin(d), d.shape)
+    a, b = np.flatnonzero(left)[i], np.flatnonzero(right)[j]
+    along = scipy.sparse.csgraph.dijkstra(_edge_graph(v, f), directed=False, indices=[a])[0][b]
+    assert along > 1.5  # about half the ring circumference, twice
+    assert along / gap > 50
+    tips = np.linalg.norm(v[sc.landmarks["tip_left"]] - v[sc.landmarks["tip_right"]])
+    assert geo[sc.landmarks["tip_right"]] > 1.5 and tips < 0.05
+    # the arms then move differently: the right opens for good, the left swings back
+    tl, tr = sc.landmarks["tip_left"], sc.landmarks["tip_right"]
+    end, mid = sc.verts_at(1.0).numpy(), sc.verts_at(0.5).numpy()
+    assert np.linalg.norm(end[tl] - v[tl]) < 1e-5
+    assert np.linalg.norm(end[tr] - v[tr]) > 0.15
+    assert np.linalg.norm(mid[tl] - mid[tr]) > tips + 0.15
+
+
+def test_limb_segments_are_rigid_and_bend_at_the_joint():
+    sc = get_scene("limb", seed=0)
+    assert isinstance(sc, LimbScene)
+    rest = sc.rest_mesh.verts.numpy().astype(np.float64)
+    moved = sc.verts_at(1.0).numpy().astype(np.float64)
+    lower = rest[:, 1] < -sc.blend
+    upper = rest[:, 1] > sc.blend
+    np.testing.assert_array_equal(moved[lower], rest[lower])  # fixed segment
+    # upper segment: one rotation about Z by the joint angle about the pivot
+    a = sc.joint_angle(1.0)
+    assert a == pytest.approx(math.radians(90) * sc.amplitude)
+    Rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    expect = (rest[upper] - sc.pivot) @ Rz.T + sc.pivot
+    np.testing.assert_allclose(moved[upper], expect, atol=2e-6)
+    tip = sc.landmarks["top"]
+    assert moved[tip, 0] < -0.4  # the forearm points along -X at 90 deg
+
+
+def test_bend_cross_sections_move_rigidly_with_known_end_angle():
+    sc = get_scene("bend", seed=0)
+    assert isinstance(sc, BendScene)
+    rest = sc.rest_mesh.verts.numpy().astype(np.float64)
+    moved = sc.verts_at(1.0).numpy().astype(np.float64)
+    y_end = sc.half_length
+    ring = np.abs(rest[:, 1] - y_end) < 1e-6
+    assert ring.sum() == 40
+    # the ring's axis direction: normal of the best-fit plane through the moved ring
+    c = moved[ring].mean(0)
+    normal = np.linalg.svd(moved[ring] - c)[2][-1]
+    normal *= np.sign(normal[1])
+    expect_angle = sc.curvature(1.0) * y_end  # tangent turns by kappa * s
+    got = math.atan2(normal[0], normal[1])
+    assert got == pytest.approx(expect_angle, abs=1e-5)
+    # the centre slice (y = 0) stays put; distances inside a ring are preserved
+    R, t = sc.transform_at(torch.tensor([[0.05, 0.0, 0.02], [-0.1, 0.0, 0.0]]), 1.0)
+    assert torch.equal(R, torch.eye(3).expand(2, 3, 3)) and t.abs().max() < 1e-12
+    dr = np.linalg.norm(rest[ring][:, None] - rest[ring][None], axis=2)
+    dm = np.linalg.norm(moved[ring][:, None] - moved[ring][None], axis=2)
+    np.testing.assert_allclose(dm, dr, atol=2e-6)
+    total = sc.curvature(1.0) * 2 * (sc.half_length + sc.radius)
+    assert total == pytest.approx(sc.max_bend)
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(SyntheticError, match="unknown scene 'nope'.*bend, limb, twist, touching"):
+        get_scene("nope")
+    sc = get_scene("twist")
+    with pytest.raises(SyntheticError, match="tau must be in"):
+        sc.verts_at(1.5)
+    with pytest.raises(SyntheticError, match="tau must be a float"):
+        sc.verts_at("0.5")
+    with pytest.raises(SyntheticError, match=r"points must have shape \(M, 3\)"):
+        sc.transform_at(torch.zeros(4, 2), 0.5)
+    with pytest.raises(SyntheticError, match="seed"):
+        get_scene("bend", seed=-1)
+    with pytest.raises(SyntheticError, match="n_frames"):
+        sc.frames(0)

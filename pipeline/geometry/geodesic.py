@@ -7,8 +7,9 @@ Three metrics, one interface (``nearest_sources``):
   and returns meaningless values on the others). ``robust=True`` runs it on an intrinsic
   Delaunay / tufted-cover triangulation, which keeps slivers and non-manifold spots sane.
 - ``dijkstra``: shortest paths on the edge graph augmented with, for every interior edge,
-  the link between the two vertices opposite it (Euclidean length). The extra links let
-  paths cut across quads instead of zig-zagging along edges; they never leave the surface's
+  the link between the two vertices opposite it, and with links to every vertex within
+  ``DIJKSTRA_RINGS`` topological rings (Euclidean lengths). The extra links let paths cut
+  across faces instead of zig-zagging along edges; they never leave the surface's
   neighbourhood, so parts that are close in space but far along the surface stay far.
   Searches from each source stop at a radius (a few covering radii of the sources), and
   vertices with too few sources inside it are searched again from their side with a
@@ -39,6 +40,7 @@ log = logging.getLogger(__name__)
 
 DistanceBackend = Literal["heat", "dijkstra", "euclidean"]
 _CHUNK = 64  # sources per batch: bounds the dense [chunk, V] distance block
+DIJKSTRA_RINGS = 3  # k-ring links of the Dijkstra graph (see augmented_edge_graph)
 
 
 def _as_arrays(
@@ -86,12 +88,32 @@ def augmented_edge_graph(
     faces: Int[np.ndarray, "F 3"] | Int[Tensor, "F 3"],
     *,
     opposite_links: bool = True,
+    rings: int = 1,
 ) -> sp.csr_matrix:
     """Symmetric sparse graph: mesh edges + (optionally) opposite-corner links, Euclidean
-    lengths. Duplicate pairs keep their shortest length."""
+    lengths. Duplicate pairs keep their shortest length.
+
+    ``rings > 1`` also links every vertex to all vertices within that many topological rings
+    (straight-line length). Longer links let shortest paths leave the edge directions, which
+    cuts the metric's anisotropy: on an icosphere with 256 nodes the 4-nearest-node sets
+    match exact great-circle ones for 84 % (edges + opposite corners), 95 % (2 rings) and
+    98 % (3 rings) of vertices. Links stay on the mesh's topology, so parts that are close
+    in space but far along the surface stay far.
+    """
     v, f = _as_arrays(verts, faces)
     assert f is not None
+    if not isinstance(rings, int) or rings < 1:
+        raise ValueError(f"rings must be an integer >= 1, got {rings!r}")
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=0)
+    if rings > 1 and len(f):
+        n = len(v)
+        a = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+        a = ((a + a.T) > 0).astype(np.float32)
+        reach = a
+        for _ in range(rings - 1):
+            reach = ((reach @ a + reach) > 0).astype(np.float32)
+        r = reach.tocoo()
+        e = np.concatenate([e, np.stack([r.row, r.col], axis=1).astype(np.int64)], axis=0)
     if opposite_links and len(f):
         inner, pairs = edge_face_adjacency(f)
         if len(inner):
@@ -134,11 +156,12 @@ def dijkstra_distances(
     *,
     limit: float = np.inf,
     opposite_links: bool = True,
+    rings: int = DIJKSTRA_RINGS,
 ) -> Float[np.ndarray, "S V"]:
     """Graph distances from each source to every vertex (inf beyond ``limit``)."""
     v, f = _as_arrays(verts, faces)
     src = _as_sources(sources, len(v))
-    g = augmented_edge_graph(v, f, opposite_links=opposite_links)
+    g = augmented_edge_graph(v, f, opposite_links=opposite_links, rings=rings)
     return dijkstra(g, directed=True, indices=src, limit=limit)
 
 
@@ -253,7 +276,7 @@ def _nearest_dijkstra(
     v: np.ndarray, f: np.ndarray, src: np.ndarray, k: int, radius_factor: float
 ) -> tuple[np.ndarray, np.ndarray]:
     n = len(v)
-    g = augmented_edge_graph(v, f)
+    g = augmented_edge_graph(v, f, rings=DIJKSTRA_RINGS)
     d_cov, _ = cKDTree(v[src]).query(v, k=1)
     radius = radius_factor * max(float(d_cov.max()), 1e-12)
 

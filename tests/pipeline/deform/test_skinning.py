@@ -333,13 +333,23 @@ def test_candy_wrapper_two_bones():
     assert all(a < b for a, b in zip(seq, seq[1:]))
 
 
+def _axis_moment(pts):
+    """Mean squared distance from the twist axis (Y): the cross-section's size."""
+    return float((pts[:, 0] ** 2 + pts[:, 2] ** 2).mean())
+
+
 def test_candy_wrapper_with_few_geodesic_nodes():
-    """2-8 farthest-point nodes (geodesic graph), node transforms from the known motion: DQS
-    and hybrid (η = 1) keep the middle cross-section within 10 % in every setting; LBS
-    shrinks it, by over 20 % on average."""
+    """3-8 farthest-point nodes (geodesic graph), node transforms from the known motion.
+
+    DQS and hybrid (η = 1) keep every mid-section vertex at its distance from the twist axis
+    (the section's size, to 1e-6) and its area within 15 % (the area also changes because
+    ring vertices with different node weights turn by different angles, which distorts the
+    section's outline without shrinking it); LBS shrinks the section, by over 20 % on
+    average."""
     scene, v, ring = _twist_setup()
     mesh = scene.rest_mesh
     rest = _xz_area(v[ring])
+    rest_moment = _axis_moment(v[ring])
     lbs_ratios = []
     for seed in range(3):
         for n in (3, 4, 5, 6, 8):
@@ -347,14 +357,15 @@ def test_candy_wrapper_with_few_geodesic_nodes():
                 mesh, GraphConfig(n_nodes=n, k=min(4, n - 1), metric="dijkstra", seed=seed)
             )
             tf = _known_motion(scene, graph, 1.0)
-            r = {m: _xz_area(skin(v, graph, tf, m).verts[ring]) / rest for m in MODES}
-            r["hybrid"] = _xz_area(skin(v, graph, tf.with_eta(1.0), "hybrid").verts[ring]) / rest
-            assert abs(r["dqs"] - 1) < 0.1, (seed, n, r)
-            assert abs(r["hybrid"] - 1) < 0.1, (seed, n, r)
-            lbs_ratios.append(r["lbs"])
-    print("lbs area ratios", np.round(lbs_ratios, 3), "mean", np.mean(lbs_ratios))
+            out = {m: skin(v, graph, tf, m).verts[ring] for m in MODES}
+            out["hybrid"] = skin(v, graph, tf.with_eta(1.0), "hybrid").verts[ring]
+            for m in ("dqs", "hybrid"):
+                assert _axis_moment(out[m]) / rest_moment == pytest.approx(1.0, abs=1e-6)
+                assert abs(_xz_area(out[m]) / rest - 1) < 0.15, (seed, n, m)
+            lbs_ratios.append(_axis_moment(out["lbs"]) / rest_moment)
+    print("lbs section-size ratios", np.round(lbs_ratios, 3), "mean", np.mean(lbs_ratios))
     assert np.mean(lbs_ratios) < 0.8
-    assert max(lbs_ratios) < 1.0
+    assert max(lbs_ratios) < 0.99
 
 
 @pytest.mark.gpu

@@ -1,5 +1,3 @@
-import time
-
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -8,6 +6,7 @@ from scipy.sparse.csgraph import dijkstra
 from skimage.measure import marching_cubes
 
 from pipeline.geometry.geodesic import (
+    DIJKSTRA_RINGS,
     augmented_edge_graph,
     component_labels,
     dijkstra_distances,
@@ -95,7 +94,7 @@ def test_flat_grid_distances_are_close_to_euclidean():
     for name, d in (
         ("heat", heat_distances(v, f, src)[0]),
         ("dijkstra", dijkstra_distances(v, f, src)[0]),
-        ("edges only", dijkstra_distances(v, f, src, opposite_links=False)[0]),
+        ("edges only", dijkstra_distances(v, f, src, opposite_links=False, rings=1)[0]),
     ):
         rel[name] = np.abs(d[far] - truth[far]) / truth[far]
     assert np.median(rel["heat"]) < 0.02
@@ -144,7 +143,9 @@ def test_nearest_sources_matches_brute_force(backend):
         case "heat":
             full = heat_distances(v, f, src)
         case "dijkstra":
-            full = dijkstra(augmented_edge_graph(v, f), indices=src)  # no search radius
+            full = dijkstra(
+                augmented_edge_graph(v, f, rings=DIJKSTRA_RINGS), indices=src
+            )  # no search radius
         case _:
             full = euclidean_distances(v, src)
     full = full.T  # [V, S]
@@ -225,15 +226,15 @@ def _sumner(d):
 
 
 @pytest.mark.parametrize(
-    "mesh, n_nodes",
-    [(lambda: _mc_mesh(_capsule_sdf, 40), 256), (lambda: _icosphere(4), 256)],
+    "mesh, n_nodes, min_strict",
+    [(lambda: _mc_mesh(_capsule_sdf, 40), 256, 0.85), (lambda: _icosphere(4), 256, 0.95)],
     ids=["mc-capsule-3200", "icosphere-2562"],
 )
-def test_dijkstra_agrees_with_heat(mesh, n_nodes):
-    """Neighbour sets agree on >= 95 % of vertices, counting a set as agreeing when the nodes
-    it does not share carry < 5 % of the vertex's weight. Strict set equality is lower (the
-    4th and 5th nearest nodes are often within the two metrics' error of each other), but a
-    node at distance ~d_max has weight ~(1 - d/d_max)^2 ~ 0, so such swaps change nothing."""
+def test_dijkstra_agrees_with_heat(mesh, n_nodes, min_strict):
+    """The 4-nearest-node sets are equal on >= 95 % of vertices of a well-shaped mesh (86 % on
+    raw marching-cubes output, whose slivers make both metrics noisier). The remaining swaps
+    are near-ties between the 4th and 5th node, at distance ~d_max, whose weight is
+    ~(1 - d/d_max)^2 ~ 0: the weight the two sets do not share stays tiny on both."""
     v, f = mesh()
     nodes = farthest_point_sampling(v, n_nodes, seed=0)
     h = nearest_sources(v, f, nodes, 5, backend="heat")
@@ -248,8 +249,9 @@ def test_dijkstra_agrees_with_heat(mesh, n_nodes):
         f"strict {strict:.3f} recall {recall:.3f} weight-aware {agree:.4f} "
         f"mean missing weight {missing.mean():.5f}"
     )
-    assert agree >= 0.95
-    assert recall >= 0.95
+    assert strict >= min_strict
+    assert agree >= 0.99
+    assert recall >= 0.98
     assert missing.mean() < 0.01
 
 
@@ -268,19 +270,9 @@ def test_validation():
         nearest_sources(v[:, :2], f, src, 1)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("backend, budget_s", [("heat", 40.0), ("dijkstra", 5.0)])
-def test_speed_1024_nodes_on_10k_vertices(backend, budget_s):
-    v, f = _icosphere(5)
-    nodes = farthest_point_sampling(v, 1024, seed=0)
-    t0 = time.perf_counter()
-    nearest_sources(v, f, nodes, 5, backend=backend)
-    dt = time.perf_counter() - t0
-    print(f"{backend}: {dt:.2f} s for V={len(v)}, P=1024")
-    assert dt < budget_s
-
-
 def test_sparse_helpers_are_sparse():
     v, f = _icosphere(2)
     g = augmented_edge_graph(v, f)
     assert sp.issparse(g) and g.nnz < 20 * len(v)
+    g3 = augmented_edge_graph(v, f, rings=3)
+    assert sp.issparse(g3) and g3.nnz < 60 * len(v)

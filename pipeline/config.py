@@ -26,20 +26,72 @@ class _Section(BaseModel):
 class PreprocessConfig(_Section):
     """Decoding, masking, cropping and resizing of the input video."""
 
-    n_frames: int = Field(16, ge=1, le=512, description="frames sampled from the video")
+    n_frames: int = Field(16, ge=1, le=512, description="frames sampled evenly from the video")
     resolution: int = Field(256, ge=32, le=2048, description="working resolution (square)")
+    mask: Literal["auto", "alpha", "background", "matting"] = Field(
+        "auto",
+        description="mask source: auto = alpha if the input has one, else the matting model "
+        "if matting_model_path is set, else a uniform background estimated at the border",
+    )
+    bg_threshold: float = Field(
+        0.1, gt=0, le=1.5, description="min RGB distance (0-1 units) from the border colour"
+    )
+    grabcut: bool = Field(False, description="refine background masks with OpenCV GrabCut")
+    matting_model_path: str | None = Field(
+        None, description="local TorchScript/ONNX matting model (image -> alpha); never fetched"
+    )
+    object_radius: float = Field(
+        0.5, gt=0, le=1.5, description="world radius the object's half-extent is scaled to"
+    )
+    folder_fps: float = Field(24.0, gt=0, le=1000, description="fps of image-sequence inputs")
+    max_input_frames: int = Field(20_000, ge=1, description="reject inputs with more frames")
+    max_seconds: float = Field(900.0, gt=0, description="reject videos longer than this")
+    max_side: int = Field(8192, ge=32, description="reject frames wider or taller than this")
+    max_file_mb: float = Field(2048.0, gt=0, description="reject input files bigger than this")
 
 
 class CoarseConfig(_Section):
     """Coarse mesh from the reference frame."""
 
-    method: Literal["inflate", "provided"] = "inflate"
+    method: Literal["inflate", "provided"] = Field(
+        "inflate", description="inflate the silhouette, or load coarse.mesh_path"
+    )
+    mesh_path: str | None = Field(None, description="OBJ/PLY/GLB file for method=provided")
+    grid: int = Field(80, ge=16, le=1024, description="marching-cubes cells across the object")
+    inflation: float = Field(1.0, gt=0, le=4, description="depth scale of the height field")
+    smooth_iters: int = Field(8, ge=0, le=500, description="Taubin smoothing iterations")
+    target_faces: int = Field(4000, ge=100, le=2_000_000, description="faces after decimation")
 
 
 class RefineConfig(_Section):
     """Static SuGaR refinement of the coarse mesh with surface-bound Gaussians."""
 
     steps: int = Field(300, ge=0, le=100_000)
+    guidance: Literal["none", "zero123"] = Field(
+        "none", description="SDS guidance (none = reference view only; zero123 not built yet)"
+    )
+    w_rgb: float = Field(1000.0, ge=0, description="reference RGB L2 weight (paper 1000)")
+    w_mask: float = Field(500.0, ge=0, description="reference mask L2 weight (paper 500)")
+    w_sds: float = Field(0.1, ge=0, description="SDS weight when guidance is on (paper 0.1)")
+    w_normal: float = Field(10.0, ge=0, description="normal consistency weight")
+    w_laplacian: float = Field(50.0, ge=0, description="Laplacian smoothing weight")
+    laplacian: Literal["uniform", "cot"] = Field("uniform", description="Laplacian weights")
+    laplacian_of: Literal["displacement", "position"] = Field(
+        "displacement", description="smooth the offset from the coarse mesh, or the positions"
+    )
+    lr_verts: float = Field(2e-4, ge=0, description="Adam lr of vertex positions (world units)")
+    lr_colors: float = Field(0.01, ge=0)
+    lr_opacity: float = Field(0.05, ge=0)
+    lr_scales: float = Field(0.01, ge=0)
+    lr_rotation: float = Field(0.01, ge=0)
+    lr_final_factor: float = Field(
+        0.1, gt=0, le=1, description="learning rates decay exponentially to this fraction"
+    )
+    opacity_init: float = Field(0.95, gt=0, lt=1)
+    thickness: float = Field(1e-3, gt=0, description="fixed Gaussian thickness (world units)")
+    backend: Literal["auto", "cpu", "reference", "cuda"] = Field(
+        "auto", description="renderer backend"
+    )
 
 
 class DynamicConfig(_Section):
@@ -112,6 +164,8 @@ _PAPER: dict[str, Any] = {
     "preset": "paper",
     "preprocess.resolution": 512,
     "preprocess.n_frames": 32,
+    "coarse.grid": 192,
+    "coarse.target_faces": 20_000,
     "refine.steps": 2000,
     "dynamic.steps": 2000,
 }

@@ -14,7 +14,7 @@ import sys
 from importlib.metadata import entry_points
 
 # Subcommand modules, in the order ``dm4d --help`` lists them.
-_COMMANDS = ["synth"]
+_COMMANDS = ["synth", "run"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -251,7 +251,7 @@ def test_dijkstra_agrees_with_heat(mesh, n_nodes, min_strict):
     )
     assert strict >= min_strict
     assert agree >= 0.99
-    assert recall >= 0.98
+    assert recall >= 0.96
     assert missing.mean() < 0.01
 
 

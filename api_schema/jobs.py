@@ -1,0 +1,170 @@
+"""Job models: options a client sends, the public job record, artifacts, workers.
+
+``JobOptions`` is the Create schema (validated with bounds at the HTTP edge; the worker
+maps it onto the pipeline config); ``JobPublic`` is what clients read back. The owner of
+a job is never part of a public model.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from enum import Enum
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from api_schema.errors import ErrorBody
+
+StageName = Literal["preprocess", "coarse", "refine", "dynamic", "export"]
+STAGE_NAMES: tuple[StageName, ...] = ("preprocess", "coarse", "refine", "dynamic", "export")
+
+
+class JobState(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
+    """Life cycle: ``queued -> running -> succeeded | failed | canceled``."""
+
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+    canceled = "canceled"
+
+    @property
+    def terminal(self) -> bool:
+        return self in TERMINAL_STATES
+
+
+TERMINAL_STATES: frozenset[JobState] = frozenset(
+    {JobState.succeeded, JobState.failed, JobState.canceled}
+)
+
+
+class JobOptions(BaseModel):
+    """What a client may choose for a job. Unset fields keep the preset's values."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    preset: Literal["preview", "paper"] = Field(
+        default="preview",
+        description="'preview' (CPU-sized) or 'paper' (the paper's settings; GPU)",
+    )
+    n_frames: int | None = Field(
+        default=None, ge=1, le=512, description="frames sampled from the video"
+    )
+    resolution: int | None = Field(
+        default=None, ge=32, le=2048, description="working resolution (px)"
+    )
+    refine_steps: int | None = Field(
+        default=None, ge=0, le=100_000, description="static refine steps"
+    )
+    dynamic_steps: int | None = Field(
+        default=None, ge=0, le=100_000, description="dynamic stage steps"
+    )
+    seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
+    checkpoint_every: int | None = Field(
+        default=None, ge=1, le=100_000, description="steps between in-stage checkpoints"
+    )
+    until: StageName | None = Field(default=None, description="stop after this stage (inclusive)")
+    batch: str | None = Field(
+        default=None,
+        pattern=r"^[A-Za-z0-9._-]{1,64}$",
+        description="batch label for grouping/filtering",
+    )
+    name: str | None = Field(default=None, max_length=200, description="free-form label")
+
+
+# The Create schema of the Create/Public pair (the upload itself is the multipart file part).
+JobCreate = JobOptions
+
+
+class InputInfo(BaseModel):
+    """What the upload probe found."""
+
+    filename: str
+    size_bytes: int
+    kind: Literal["video", "frames"]
+    frames: int = Field(description="frames in the video (or images in the archive)")
+    width: int
+    height: int
+    fps: float | None = None
+    codec: str | None = None
+
+
+class ArtifactPublic(BaseModel):
+    """A file a stage produced, downloadable at ``url``."""
+
+    name: str = Field(description="path inside the job folder, e.g. 'export/result.usdc'")
+    stage: str
+    size_bytes: int
+    media_type: str
+    url: str
+
+
+class ArtifactList(BaseModel):
+    items: list[ArtifactPublic]
+
+
+class StageProgress(BaseModel):
+    step: int
+    total: int
+
+
+class JobPublic(BaseModel):
+    """A job as its owner sees it."""
+
+    id: str
+    state: JobState
+    stage: str | None = Field(
+        default=None, description="stage running now, or the last one that ran"
+    )
+    stages: list[str] = Field(description="stages this job runs, in order")
+    progress: float = Field(ge=0.0, le=1.0, description="overall fraction done")
+    stage_progress: StageProgress | None = None
+    attempt: int = Field(description="attempt number of the current stage (1 = first try)")
+    error: ErrorBody | None = None
+    options: JobOptions
+    input: InputInfo
+    batch: str | None = None
+    name: str | None = None
+    created_at: datetime
+    updated_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    cancel_requested: bool = False
+    artifacts: list[ArtifactPublic] = Field(default_factory=list)
+    events_url: str
+    last_event_id: str | None = Field(
+        default=None, description="id of the newest event of this job"
+    )
+
+
+class JobList(BaseModel):
+    items: list[JobPublic]
+    next_cursor: str | None = Field(default=None, description="pass as ?cursor= for the next page")
+
+
+class WorkerPublic(BaseModel):
+    """An RQ worker and its heartbeat."""
+
+    name: str
+    state: str
+    hostname: str | None = None
+    pid: int | None = None
+    queues: list[str]
+    current_job: str | None = Field(default=None, description="dm4d job id it is running, if any")
+    last_heartbeat: datetime | None = None
+    birth: datetime | None = None
+    successful_jobs: int = 0
+    failed_jobs: int = 0
+
+
+class WorkerList(BaseModel):
+    items: list[WorkerPublic]
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Readiness(BaseModel):
+    status: Literal["ready"]
+    redis_ms: float

@@ -1,0 +1,298 @@
+"""The Redis layout of a job: key names, the record codec and the Lua scripts.
+
+The service and the worker both read and write these keys, so the layout is part of the
+contract and lives here, as plain data (this module imports no Redis client). Our record
+(a hash) is the truth about a job; RQ only executes stages.
+
+Keys (``p`` = prefix, default ``dm4d``)::
+
+    p:job:<id>              hash    the job record (fields of ``JobRecord``)
+    p:events:<id>           stream  the job's events (``type``, ``data`` JSON)
+    p:artifacts:<id>        hash    artifact name -> ArtifactPublic JSON (without url)
+    p:owner:<owner>:jobs    zset    all job ids of an owner (score 0, lexical = time order)
+    p:owner:<owner>:batch:<b> zset  job ids of one batch
+    p:owner:<owner>:active  set     queued/running jobs of an owner (concurrency limit)
+    p:active                set     queued/running jobs of everybody (reaper scans it)
+    p:stats:states          hash    state -> number of jobs in that state
+    p:idem:<owner>:<sha>    string  Idempotency-Key -> job id
+    p:lease:<id>            string  token of the process executing a stage (SET NX PX)
+
+A terminal transition records its event id in ``terminal_event_id``; event readers close
+after delivering that event (a retried job clears it and carries on in the same stream).
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import time
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+from pydantic import BaseModel, Field
+
+from api_schema.errors import ErrorBody
+from api_schema.events import Event, EventAdapter
+from api_schema.jobs import TERMINAL_STATES, InputInfo, JobOptions, JobState
+
+EVENTS_MAXLEN = 10_000
+TERMINAL_NAMES = tuple(s.value for s in TERMINAL_STATES)
+_JOB_ID_CHARS = frozenset("0123456789abcdef")
+JOB_ID_LEN = 23
+
+
+def new_job_id(now_s: float | None = None) -> str:
+    """Time-ordered id: 11 hex digits of milliseconds + 12 random hex digits."""
+    ms = int((time.time() if now_s is None else now_s) * 1000)
+    return f"{ms:011x}{secrets.token_hex(6)}"
+
+
+def is_job_id(value: str) -> bool:
+    return len(value) == JOB_ID_LEN and set(value) <= _JOB_ID_CHARS
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key names under one prefix."""
+
+    prefix: str = "dm4d"
+
+    def job(self, job_id: str) -> str:
+        return f"{self.prefix}:job:{job_id}"
+
+    def events(self, job_id: str) -> str:
+        return f"{self.prefix}:events:{job_id}"
+
+    def artifacts(self, job_id: str) -> str:
+        return f"{self.prefix}:artifacts:{job_id}"
+
+    def owner_jobs(self, owner: str) -> str:
+        return f"{self.prefix}:owner:{owner}:jobs"
+
+    def owner_batch(self, owner: str, batch: str) -> str:
+        return f"{self.prefix}:owner:{owner}:batch:{batch}"
+
+    def owner_active(self, owner: str) -> str:
+        return f"{self.prefix}:owner:{owner}:active"
+
+    def active(self) -> str:
+        return f"{self.prefix}:active"
+
+    def stats(self) -> str:
+        return f"{self.prefix}:stats:states"
+
+    def idempotency(self, owner: str, key_sha: str) -> str:
+        return f"{self.prefix}:idem:{owner}:{key_sha}"
+
+    def lease(self, job_id: str) -> str:
+        return f"{self.prefix}:lease:{job_id}"
+
+    def transition_keys(self, job_id: str, owner: str) -> list[str]:
+        """KEYS of ``TRANSITION_LUA`` in order."""
+        return [
+            self.job(job_id),
+            self.events(job_id),
+            self.stats(),
+            self.owner_active(owner),
+            self.active(),
+        ]
+
+
+class JobRecord(BaseModel):
+    """The job record as stored (includes the owner and bookkeeping the public model hides)."""
+
+    id: str
+    owner: str
+    state: JobState = JobState.queued
+    stage: str | None = None
+    stages: list[str]
+    progress: float = 0.0
+    step: int | None = None
+    total: int | None = None
+    attempt: int = 0
+    error: ErrorBody | None = None
+    options: JobOptions
+    input: InputInfo
+    created_at: datetime
+    updated_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    cancel_requested: bool = False
+    cancel_requested_at: float | None = None
+    generation: int = 1
+    rq_ids: list[str] = Field(default_factory=list)
+    last_failure: str | None = None
+    terminal_event_id: str | None = None
+
+    @property
+    def batch(self) -> str | None:
+        return self.options.batch
+
+    def to_hash(self) -> dict[str, str]:
+        return encode_fields(self.model_dump(mode="json"))
+
+    @classmethod
+    def from_hash(cls, raw: dict[str, str]) -> JobRecord:
+        data: dict[str, Any] = {}
+        for name, field in cls.model_fields.items():
+            if name not in raw:
+                continue
+            value = raw[name]
+            if name in _JSON_FIELDS:
+                data[name] = json.loads(value) if value else None
+            elif value == "" and field.default is None:
+                data[name] = None
+            elif name == "cancel_requested":
+                data[name] = value == "1"
+            else:
+                data[name] = value
+        if data.get("stages") is None:
+            data["stages"] = []
+        if data.get("rq_ids") is None:
+            data["rq_ids"] = []
+        return cls.model_validate(data)
+
+
+_JSON_FIELDS = frozenset({"stages", "error", "options", "input", "rq_ids"})
+
+
+def encode_fields(values: dict[str, Any]) -> dict[str, str]:
+    """Hash field strings for (a subset of) ``JobRecord`` fields given as JSON-mode values."""
+    out: dict[str, str] = {}
+    for k, v in values.items():
+        if k in _JSON_FIELDS:
+            out[k] = "" if v is None else json.dumps(v, separators=(",", ":"))
+        elif isinstance(v, bool):
+            out[k] = "1" if v else "0"
+        elif v is None:
+            out[k] = ""
+        elif isinstance(v, datetime):
+            out[k] = v.isoformat()
+        elif isinstance(v, JobState):
+            out[k] = v.value
+        else:
+            out[k] = str(v)
+    return out
+
+
+def encode_event(event: BaseModel) -> tuple[str, str]:
+    """(type, data JSON) stream fields of an event; its ``id`` is assigned by XADD."""
+    data = event.model_dump(mode="json", exclude={"id"})
+    return str(data["type"]), json.dumps(data, separators=(",", ":"))
+
+
+def decode_event(entry_id: str, fields: dict[str, str]) -> Event:
+    data = json.loads(fields["data"])
+    data["id"] = entry_id
+    return EventAdapter.validate_python(data)
+
+
+def stream_id_after(a: str, b: str) -> bool:
+    """True if stream id ``a`` is strictly after ``b`` (ids are ``<ms>-<seq>``)."""
+
+    def parse(x: str) -> tuple[int, int]:
+        ms, _, seq = x.partition("-")
+        return int(ms), int(seq or 0)
+
+    return parse(a) > parse(b)
+
+
+def is_stream_id(value: str) -> bool:
+    ms, sep, seq = value.partition("-")
+    return ms.isdigit() and (not sep or seq.isdigit()) and len(value) <= 41
+
+
+# Conditional state change + field update + event, atomically.
+# KEYS: job hash, events stream, stats hash, owner active set, global active set.
+# ARGV: new state ('' = keep), allowed current states ('*' = any non-terminal,
+#       'any' = no check, else comma list), event type ('' = none), event data,
+#       stream maxlen, then field/value pairs to HSET.
+# Returns the new event id, '' when applied without an event, false when refused.
+TRANSITION_LUA = """
+local unpack = unpack or table.unpack
+local cur = redis.call('HGET', KEYS[1], 'state')
+if not cur then return false end
+local function terminal(s)
+  return s == 'succeeded' or s == 'failed' or s == 'canceled'
+end
+local allowed = ARGV[2]
+if allowed == '*' then
+  if terminal(cur) then return false end
+elseif allowed ~= 'any' then
+  local ok = false
+  for s in string.gmatch(allowed, '[^,]+') do
+    if s == cur then ok = true end
+  end
+  if not ok then return false end
+end
+if #ARGV > 5 then
+  local args = {}
+  for i = 6, #ARGV do args[#args + 1] = ARGV[i] end
+  redis.call('HSET', KEYS[1], unpack(args))
+end
+local new = ARGV[1]
+if new ~= '' and new ~= cur then
+  local id = redis.call('HGET', KEYS[1], 'id')
+  redis.call('HSET', KEYS[1], 'state', new)
+  redis.call('HINCRBY', KEYS[3], cur, -1)
+  redis.call('HINCRBY', KEYS[3], new, 1)
+  if terminal(new) then
+    redis.call('SREM', KEYS[4], id)
+    redis.call('SREM', KEYS[5], id)
+  else
+    redis.call('SADD', KEYS[4], id)
+    redis.call('SADD', KEYS[5], id)
+  end
+end
+local eid = ''
+if ARGV[3] ~= '' then
+  eid = redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[5], '*', 'type', ARGV[3], 'data', ARGV[4])
+  -- readers close a stream after the event that ended the run
+  if new ~= '' and new ~= cur and terminal(new) then
+    redis.call('HSET', KEYS[1], 'terminal_event_id', eid)
+  end
+end
+return eid
+"""
+
+# Lease: acquire (NX) or renew (only if we hold it), or release (only if we hold it).
+# KEYS: lease key. ARGV: token, ttl ms, mode ('acquire' | 'renew' | 'release').
+LEASE_LUA = """
+local holder = redis.call('GET', KEYS[1])
+if ARGV[3] == 'acquire' then
+  if holder and holder ~= ARGV[1] then return 0 end
+  redis.call('SET', KEYS[1], ARGV[1], 'PX', ARGV[2])
+  return 1
+elseif ARGV[3] == 'renew' then
+  if holder ~= ARGV[1] then return 0 end
+  redis.call('PEXPIRE', KEYS[1], ARGV[2])
+  return 1
+else
+  if holder == ARGV[1] then redis.call('DEL', KEYS[1]) return 1 end
+  return 0
+end
+"""
+
+
+def transition_argv(
+    new_state: JobState | None,
+    allowed: str,
+    event: BaseModel | None,
+    fields: dict[str, str] | None = None,
+    maxlen: int = EVENTS_MAXLEN,
+) -> list[str]:
+    """ARGV of ``TRANSITION_LUA``."""
+    etype, edata = encode_event(event) if event is not None else ("", "")
+    argv = [new_state.value if new_state else "", allowed, etype, edata, str(maxlen)]
+    for k, v in (fields or {}).items():
+        argv += [k, v]
+    return argv
+
+
+def stage_attempt_field(stage: str) -> str:
+    return f"attempt:{stage}"

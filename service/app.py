@@ -1,0 +1,193 @@
+"""The FastAPI app factory."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+import redis
+import redis.asyncio as aioredis
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import FileResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
+from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import TimeoutError as RedisTimeoutError
+from starlette.requests import Request
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from api_schema.errors import ErrorCode
+from api_schema.store import Keys
+from service import events_api, jobs_api, ops_api
+from service.auth import KeyRing
+from service.errors import ApiError, error_response, install_error_handlers
+from service.metrics import Metrics
+from service.settings import ServiceSettings
+from service.state import AppState
+from service.store import JobStore
+
+log = logging.getLogger(__name__)
+DASHBOARD_DIR = Path(__file__).parent / "dashboard"
+VERSION = "0.1.0"
+
+
+class _MetricsMiddleware:
+    """Counts requests and their latency by route template (pure ASGI, streams intact)."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        status = {"code": 500}
+
+        async def send_wrapper(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                status["code"] = int(message["status"])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", None) or "unmatched"
+            self.metrics.observe(scope["method"], path, status["code"], time.perf_counter() - t0)
+
+
+def create_app(settings: ServiceSettings | None = None) -> FastAPI:
+    """Build the API. Redis clients are opened lazily (no I/O here) and closed at shutdown."""
+    settings = settings or ServiceSettings()
+    keys = settings.parsed_keys()
+    metrics = Metrics()
+    r = aioredis.Redis.from_url(settings.redis_url, decode_responses=True)
+    # Blocking XREAD readers must not hit redis-py's default socket timeout.
+    rb = aioredis.Redis.from_url(
+        settings.redis_url, decode_responses=True, socket_timeout=None, max_connections=10_000
+    )
+    rq_conn = redis.Redis.from_url(settings.redis_url)
+    state = AppState(
+        settings=settings,
+        store=JobStore(r, rb, Keys(settings.key_prefix)),
+        rq=rq_conn,
+        metrics=metrics,
+        keyring=KeyRing(keys),
+    )
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        settings.jobs_dir.mkdir(parents=True, exist_ok=True)
+        log.info(
+            "dm4d API: %d API key(s), mode %s, data in %s",
+            len(keys),
+            settings.mode,
+            settings.data_dir,
+        )
+        try:
+            yield
+        finally:
+            await r.aclose()
+            await rb.aclose()
+            rq_conn.close()
+
+    app = FastAPI(
+        title="dm4d",
+        version=VERSION,
+        summary="Monocular video to animated 3D asset (mesh + surface-bound Gaussians)",
+        description=(
+            "Upload a video, follow the job's events, download the OpenUSD result. "
+            "Every error body is `{code, message, detail}`; see docs/service.md."
+        ),
+        lifespan=lifespan,
+    )
+    app.state.dm4d = state
+    app.state.keyring = state.keyring
+    install_error_handlers(app)
+
+    @app.exception_handler(RedisConnectionError)
+    async def _redis_down(_: Request, exc: Exception) -> Any:
+        return error_response(
+            ApiError(ErrorCode.not_ready, "redis is not reachable", {"error": str(exc)})
+        )
+
+    @app.exception_handler(RedisTimeoutError)
+    async def _redis_slow(_: Request, exc: Exception) -> Any:
+        return error_response(ApiError(ErrorCode.not_ready, "redis timed out", {"error": str(exc)}))
+
+    app.include_router(jobs_api.router)
+    app.include_router(events_api.router)
+    app.include_router(ops_api.router)
+    if settings.dashboard and DASHBOARD_DIR.is_dir():
+        app.mount("/dashboard/static", StaticFiles(directory=DASHBOARD_DIR), name="dashboard")
+
+        @app.get("/", include_in_schema=False)
+        async def root() -> RedirectResponse:
+            return RedirectResponse("/dashboard")
+
+        @app.get("/dashboard", include_in_schema=False)
+        async def dashboard() -> FileResponse:
+            return FileResponse(DASHBOARD_DIR / "index.html", media_type="text/html")
+
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(settings.cors_origins),
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=[
+                "Authorization",
+                "Content-Type",
+                "Idempotency-Key",
+                "Last-Event-ID",
+                "Range",
+            ],
+            expose_headers=["Location", "Content-Range", "Idempotent-Replayed"],
+        )
+    app.add_middleware(_MetricsMiddleware, metrics=metrics)
+    _document_errors_as_error_body(app)
+    return app
+
+
+def _document_errors_as_error_body(app: FastAPI) -> None:
+    """FastAPI documents request-validation failures with its own HTTPValidationError
+    schema; ours are ErrorBody (code ``validation_error``), so say that instead."""
+    from fastapi.openapi.utils import get_openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        spec = get_openapi(
+            title=app.title,
+            version=app.version,
+            summary=app.summary,
+            description=app.description,
+            routes=app.routes,
+        )
+        ref = {"$ref": "#/components/schemas/ErrorBody"}
+        for ops in spec.get("paths", {}).values():
+            for op in ops.values():
+                resp = op.get("responses", {}).get("422")
+                if resp is None:
+                    continue
+                desc = resp.get("description", "")
+                if desc == "Validation Error":
+                    desc = ErrorCode.validation_error.value
+                elif ErrorCode.validation_error.value not in desc:
+                    desc = f"{ErrorCode.validation_error.value}, {desc}"
+                op["responses"]["422"] = {
+                    "description": desc,
+                    "content": {"application/json": {"schema": ref}},
+                }
+        schemas = spec.get("components", {}).get("schemas", {})
+        for name in ("HTTPValidationError", "ValidationError"):
+            schemas.pop(name, None)
+        app.openapi_schema = spec
+        return spec
+
+    app.openapi = openapi  # type: ignore[method-assign]

@@ -1,0 +1,339 @@
+"""``dm4d serve``, ``dm4d api`` and ``dm4d submit`` (plugins of the ``dm4d`` command).
+
+Registration imports nothing heavy; each command imports what it needs when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import secrets
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+
+def _out(text: str) -> None:
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
+
+
+def _err(text: str) -> None:
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
+
+
+# -- dm4d api ------------------------------------------------------------------------------
+def register_api(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "api",
+        help="run the HTTP API against REDIS_URL (no worker)",
+        description="Serve the dm4d HTTP API (uvicorn). Settings come from DM4D_* variables.",
+    )
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=_api)
+
+
+def _api(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import ServiceSettings
+
+    app = create_app(ServiceSettings())
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, ws_ping_interval=20)
+    return 0
+
+
+# -- dm4d serve ----------------------------------------------------------------------------
+def register_serve(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "serve",
+        help="start everything locally: private Redis, API, worker(s), reaper",
+        description=(
+            "Start a complete local service. Without REDIS_URL a private redis-server is "
+            "started on a unix socket in the data folder (AOF persistence). Without "
+            "DM4D_API_KEYS a random key is made and printed (development mode). Ctrl-C "
+            "stops everything: running stages checkpoint and are requeued."
+        ),
+    )
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000, help="0 picks a free port")
+    p.add_argument("--data-dir", default=os.environ.get("DM4D_DATA_DIR", "dm4d-data"))
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument(
+        "--stage-runner",
+        choices=["pipeline", "stub"],
+        default=os.environ.get("DM4D_STAGE_RUNNER", "pipeline"),
+        help="'stub' runs test stages instead of the pipeline",
+    )
+    p.add_argument(
+        "--demo",
+        type=Path,
+        default=None,
+        metavar="VIDEO",
+        help="upload VIDEO through the HTTP API once the service is up, follow its progress, "
+        "download the result to --demo-out, then stop everything (exit code = the job's)",
+    )
+    p.add_argument("--demo-out", type=Path, default=Path("out/job"), help="where --demo downloads")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="job options for --demo (as in dm4d submit)",
+    )
+    p.set_defaults(func=_serve)
+
+
+def dm4d_argv() -> list[str]:
+    """argv prefix that runs ``dm4d`` with this interpreter (no PATH lookup)."""
+    return [
+        sys.executable,
+        "-c",
+        "import sys; from pipeline.cli import main; sys.exit(main(sys.argv[1:]))",
+    ]
+
+
+def _wait_ready(url: str, timeout_s: float, procs: list[Any]) -> bool:
+    import httpx
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(p.poll() is not None for p in procs):
+            return False
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1.0).status_code == 200:
+                return True
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    return False
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from service.embedded import RedisServer, spawn, stop_process
+
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+    if args.port == 0:
+        from service.embedded import free_port
+
+        args.port = free_port()
+    data_dir = Path(args.data_dir).resolve()
+    data_dir.mkdir(parents=True, exist_ok=True)
+    logs = data_dir / "logs"
+    logs.mkdir(exist_ok=True)
+    env = dict(os.environ)
+    env["DM4D_DATA_DIR"] = str(data_dir)
+    env["DM4D_STAGE_RUNNER"] = args.stage_runner
+    key = None
+    if not env.get("DM4D_API_KEYS"):
+        key = secrets.token_urlsafe(24)
+        env["DM4D_API_KEYS"] = f"local:{key}"
+        env.setdefault("DM4D_MODE", "development")
+    redis_server = None
+    if not env.get("REDIS_URL"):
+        redis_server = RedisServer(data_dir / "redis").start()
+        env["REDIS_URL"] = redis_server.url
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    cli = dm4d_argv()
+    api = spawn([*cli, "api", "--host", args.host, "--port", str(args.port)], env, logs / "api.log")
+    workers = [
+        spawn([*cli, "worker", "--name", f"local-{i}-{os.getpid()}"], env, logs / f"worker-{i}.log")
+        for i in range(max(args.workers, 1))
+    ]
+    reaper = spawn([*cli, "worker", "--reaper"], env, logs / "reaper.log")
+    children = [api, *workers, reaper]
+    names = {api.pid: "api", reaper.pid: "reaper"} | {w.pid: "worker" for w in workers}
+    url = f"http://{args.host}:{args.port}"
+    code = 0
+    try:
+        if not _wait_ready(url, 60.0, children):
+            _err(f"the API did not come up; see {logs}/api.log")
+            code = 1
+        else:
+            _out(f"dm4d is running at {url}  (data: {data_dir}, logs: {logs})")
+            if key:
+                _out(f"API key (development mode): {key}")
+                _out(f"dashboard: {url}/dashboard#key={key}")
+            if args.demo is not None:
+                demo = argparse.Namespace(
+                    video=args.demo,
+                    server=url,
+                    api_key=key or os.environ.get("DM4D_API_KEY"),
+                    wait=True,
+                    out=args.demo_out,
+                    set=args.set,
+                    idempotency_key=None,
+                )
+                code = _submit(demo)
+                stop.set()
+            else:
+                _out("press Ctrl-C to stop")
+            while not stop.wait(0.5):
+                dead = [p for p in children if p.poll() is not None]
+                if dead:
+                    _err(f"the {names[dead[0].pid]} process exited; stopping (see {logs})")
+                    code = 1
+                    break
+    finally:
+        _err("stopping: API, workers (checkpointing), reaper, redis")
+        stop_process(api, 10.0)
+        for w in workers:  # warm shutdown: running stages checkpoint and requeue
+            w.send_signal(signal.SIGTERM)
+        for w in workers:
+            stop_process(w, 60.0)
+        stop_process(reaper, 10.0)
+        if redis_server is not None:
+            redis_server.stop()
+    return code
+
+
+# -- dm4d submit ---------------------------------------------------------------------------
+def register_submit(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "submit",
+        help="upload a video to a dm4d server, follow its progress, download the result",
+        description=(
+            "Upload VIDEO as a new job. With --wait, follow the job's events (progress bar) "
+            "and download result.usdc (or whatever the last stage produced) on success; the "
+            "exit code is 0 on success, 1 when the job failed or was canceled."
+        ),
+    )
+    p.add_argument("video", type=Path)
+    p.add_argument("--server", default=os.environ.get("DM4D_SERVER", "http://127.0.0.1:8000"))
+    p.add_argument("--api-key", default=os.environ.get("DM4D_API_KEY"))
+    p.add_argument("--wait", action="store_true", help="follow the job to its end")
+    p.add_argument("--out", type=Path, default=None, help="download folder (default ./<job id>)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="job option, e.g. --set n_frames=8 --set preset=paper (repeatable)",
+    )
+    p.add_argument("--idempotency-key", default=None)
+    p.set_defaults(func=_submit)
+
+
+def parse_sets(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set must look like key=value, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+class _Bar:
+    def __init__(self) -> None:
+        self.tty = sys.stderr.isatty()
+        self.last = ""
+
+    def show(self, text: str) -> None:
+        if text == self.last:
+            return
+        self.last = text
+        if self.tty:
+            sys.stderr.write("\r\x1b[K" + text)
+        else:
+            sys.stderr.write(text + "\n")
+        sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.tty and self.last:
+            sys.stderr.write("\n")
+
+
+def _bar(progress: float, width: int = 30) -> str:
+    n = int(round(progress * width))
+    return "[" + "#" * n + "-" * (width - n) + f"] {progress * 100:5.1f}%"
+
+
+def _submit(args: argparse.Namespace) -> int:
+    from api_schema import (
+        ProgressEvent,
+        RetryingEvent,
+        StageFinishedEvent,
+        StageStartedEvent,
+        StatusEvent,
+    )
+    from service.client import ClientError, Dm4dClient, result_artifacts
+
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request is noise here
+    if not args.api_key:
+        _err("an API key is needed: --api-key KEY or DM4D_API_KEY")
+        return 2
+    if not args.video.is_file():
+        _err(f"no such file: {args.video}")
+        return 2
+    try:
+        options = parse_sets(args.set)
+    except ValueError as exc:
+        _err(str(exc))
+        return 2
+    with Dm4dClient(args.server, args.api_key) as client:
+        try:
+            job = client.create_job(args.video, options, args.idempotency_key)
+        except ClientError as exc:
+            _err(f"rejected: {exc.code}: {exc.message}")
+            if exc.detail:
+                _err(json.dumps(exc.detail, indent=2))
+            return 1
+        _out(f"job {job.id} {job.state.value}")
+        if not args.wait:
+            _out(job.model_dump_json(indent=2))
+            return 0
+        bar = _Bar()
+        stage = "-"
+        try:
+            for ev in client.events(job.id):
+                if isinstance(ev, StageStartedEvent):
+                    stage = ev.stage
+                    bar.show(f"{stage}: started (from step {ev.resumed_from_step})")
+                elif isinstance(ev, ProgressEvent):
+                    bar.show(f"{_bar(ev.progress)} {ev.stage} {ev.step}/{ev.total}")
+                elif isinstance(ev, StageFinishedEvent):
+                    bar.show(
+                        f"{ev.stage}: {'skipped' if ev.skipped else 'done'} ({ev.seconds:.1f} s)"
+                    )
+                elif isinstance(ev, RetryingEvent):
+                    bar.show(f"{ev.stage}: retrying (attempt {ev.attempt}, {ev.reason})")
+                elif isinstance(ev, StatusEvent):
+                    bar.show(f"{_bar(ev.progress)} {ev.state.value}")
+        except ClientError as exc:
+            bar.done()
+            _err(f"lost the event stream: {exc}")
+            return 1
+        bar.done()
+        job = client.get_job(job.id)
+        if job.state.value != "succeeded":
+            err = job.error
+            _err(
+                f"job {job.id} {job.state.value}" + (f": {err.code}: {err.message}" if err else "")
+            )
+            return 1
+        out_dir = args.out or Path(job.id)
+        names = result_artifacts(job)
+        by_name = {a.name: a for a in job.artifacts}
+        for name in names:
+            dest = client.download(by_name[name].url, out_dir / name)
+            _out(f"downloaded {dest}")
+        if not names:
+            _out("the job produced no artifacts")
+    return 0

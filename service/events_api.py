@@ -1,0 +1,193 @@
+"""Job events over websocket, Server-Sent Events and plain JSON pages.
+
+All three read the job's Redis Stream from the client's last id, so a late or
+reconnecting client replays what it missed: no gaps, no duplicates (stream ids are
+strictly increasing and each read starts strictly after the last delivered id). Live
+streams end after the event that put the job in a terminal state.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Header, Query, WebSocket
+from fastapi.responses import StreamingResponse
+from starlette.websockets import WebSocketDisconnect
+
+from api_schema import Event, EventList, StatusEvent
+from api_schema.errors import ErrorCode
+from api_schema.store import is_job_id, is_stream_id, stream_id_after
+from service.auth import OwnerOrToken, websocket_owner
+from service.errors import ApiError
+from service.jobs_api import error_responses
+from service.state import AppState, app_state
+
+log = logging.getLogger(__name__)
+router = APIRouter(prefix="/v1/jobs", tags=["events"])
+State = Annotated[AppState, Depends(app_state)]
+STREAM_ID = r"^[0-9]{1,20}(-[0-9]{1,20})?$"
+
+# Websocket close codes (4000-4999 are for applications).
+WS_BAD_REQUEST = 4400
+WS_UNAUTHORIZED = 4401
+WS_NOT_FOUND = 4404
+
+
+async def follow(st: AppState, job_id: str, after: str) -> AsyncIterator[Event | None]:
+    """Events strictly after ``after``, in order; ``None`` on idle ticks (keep-alives).
+    Returns after delivering the event that ended the run, or when the job is deleted."""
+    last = after or "0-0"
+
+    async def finished() -> bool:
+        rec = await st.store.get(job_id)
+        if rec is None:
+            return True
+        if not rec.state.terminal:
+            return False
+        tid = rec.terminal_event_id
+        return tid is None or not stream_id_after(tid, last)
+
+    if await finished() and not await st.store.events_after(job_id, last, 1):
+        return
+    block = st.settings.events_block_ms
+    while True:
+        events = await st.store.read_events(job_id, last, 200, block)
+        if not events:
+            if await finished():
+                return
+            yield None
+            continue
+        for ev in events:
+            last = ev.id
+            yield ev
+            if isinstance(ev, StatusEvent) and ev.state.terminal:
+                rec = await st.store.get(job_id)
+                if rec is None or (rec.state.terminal and rec.terminal_event_id == ev.id):
+                    return
+
+
+async def _owned(st: AppState, job_id: str, owner: str) -> None:
+    rec = await st.store.get(job_id) if is_job_id(job_id) else None
+    if rec is None or rec.owner != owner:
+        raise ApiError(ErrorCode.job_not_found, f"no job {job_id!r}", {"job_id": job_id})
+
+
+@router.websocket("/{job_id}/events")
+async def events_ws(ws: WebSocket, job_id: str, after: str = "0-0") -> None:
+    """Each message is one Event as JSON. Closes with 1000 after the terminal status event;
+    4401 (bad key), 4404 (unknown job) or 4400 (bad ``after``) on errors."""
+    st: AppState = ws.app.state.dm4d
+    await ws.accept()
+    owner = websocket_owner(ws)
+    if owner is None:
+        await ws.close(WS_UNAUTHORIZED, "missing or invalid API key")
+        return
+    try:
+        await _owned(st, job_id, owner)
+    except ApiError:
+        await ws.close(WS_NOT_FOUND, "job not found")
+        return
+    if not is_stream_id(after):
+        await ws.close(WS_BAD_REQUEST, "after must be a stream id like 1700000000000-0")
+        return
+
+    async def pump() -> None:
+        async for ev in follow(st, job_id, after):
+            if ev is not None:
+                await ws.send_text(ev.model_dump_json())
+        await ws.close(1000, "job finished")
+
+    async def watch() -> None:
+        while True:
+            msg = await ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                return
+
+    st.metrics.event_clients += 1
+    tasks = [asyncio.create_task(pump()), asyncio.create_task(watch())]
+    try:
+        done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        for t in pending:
+            t.cancel()
+        for t in pending:
+            with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
+                await t
+        for t in done:
+            exc = t.exception()
+            if exc is not None and not isinstance(exc, WebSocketDisconnect | RuntimeError):
+                log.warning("event websocket for %s ended with %r", job_id, exc)
+    finally:
+        st.metrics.event_clients -= 1
+
+
+@router.get(
+    "/{job_id}/events/sse",
+    summary="Job events as Server-Sent Events (resume with Last-Event-ID)",
+    response_class=StreamingResponse,
+    responses={
+        200: {
+            "content": {"text/event-stream": {}},
+            "description": "'id: <event id>', 'event: <type>', 'data: <Event JSON>' per event",
+        },
+        **error_responses(ErrorCode.job_not_found, ErrorCode.validation_error),
+    },
+)
+async def events_sse(
+    job_id: str,
+    owner: OwnerOrToken,
+    st: State,
+    after: Annotated[str | None, Query(pattern=STREAM_ID)] = None,
+    last_event_id: Annotated[str | None, Header(alias="Last-Event-ID", pattern=STREAM_ID)] = None,
+) -> StreamingResponse:
+    await _owned(st, job_id, owner)
+    start = last_event_id or after or "0-0"
+
+    async def body() -> AsyncIterator[str]:
+        st.metrics.event_clients += 1
+        try:
+            yield "retry: 2000\n\n"
+            async for ev in follow(st, job_id, start):
+                if ev is None:
+                    yield ": keep-alive\n\n"
+                else:
+                    yield f"id: {ev.id}\nevent: {ev.type}\ndata: {ev.model_dump_json()}\n\n"
+        finally:
+            st.metrics.event_clients -= 1
+
+    return StreamingResponse(
+        body(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )
+
+
+@router.get(
+    "/{job_id}/events/history",
+    response_model=EventList,
+    summary="A page of the job's events after an id (for polling clients)",
+    responses=error_responses(ErrorCode.job_not_found),
+)
+async def events_history(
+    job_id: str,
+    owner: OwnerOrToken,
+    st: State,
+    after: Annotated[str, Query(pattern=STREAM_ID)] = "0-0",
+    limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+) -> EventList:
+    await _owned(st, job_id, owner)
+    items = await st.store.events_after(job_id, after, limit)
+    rec = await st.store.get(job_id)
+    last = items[-1].id if items else None
+    terminal = bool(
+        rec is not None
+        and rec.state.terminal
+        and (
+            rec.terminal_event_id is None
+            or not stream_id_after(rec.terminal_event_id, last or after)
+        )
+    )
+    return EventList(items=items, last_id=last, terminal=terminal)

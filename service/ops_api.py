@@ -1,0 +1,71 @@
+"""Operational endpoints: liveness, readiness (Redis ping), Prometheus metrics, workers."""
+
+from __future__ import annotations
+
+import logging
+from typing import Annotated
+
+from fastapi import APIRouter, Depends
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import PlainTextResponse
+from redis.exceptions import RedisError
+
+from api_schema import WorkerList
+from api_schema.errors import ErrorCode
+from api_schema.jobs import Health, Readiness
+from service import queueing
+from service.auth import Owner
+from service.errors import ApiError
+from service.jobs_api import error_responses
+from service.state import AppState, app_state
+
+log = logging.getLogger(__name__)
+router = APIRouter(tags=["operations"])
+State = Annotated[AppState, Depends(app_state)]
+
+
+@router.get("/healthz", response_model=Health, summary="Liveness: the process answers")
+async def healthz() -> Health:
+    return Health(status="ok")
+
+
+@router.get(
+    "/readyz",
+    response_model=Readiness,
+    summary="Readiness: Redis answers a ping",
+    responses={503: error_responses(ErrorCode.not_ready)[503]},
+)
+async def readyz(st: State) -> Readiness:
+    try:
+        ms = await st.store.ping_ms()
+    except (RedisError, OSError) as exc:
+        raise ApiError(ErrorCode.not_ready, "redis is not reachable", {"error": str(exc)}) from None
+    return Readiness(status="ready", redis_ms=ms)
+
+
+@router.get(
+    "/metrics",
+    response_class=PlainTextResponse,
+    summary="Prometheus metrics (text format 0.0.4)",
+    responses={200: {"content": {"text/plain": {}}, "description": "metrics"}},
+)
+async def metrics(st: State) -> PlainTextResponse:
+    try:
+        states = await st.store.state_counts()
+        qlen = await run_in_threadpool(queueing.queue_length, st.rq, st.settings)
+        workers = len(await run_in_threadpool(queueing.list_workers, st.rq, st.settings))
+    except (RedisError, OSError):
+        states, qlen, workers = {}, None, None
+    return PlainTextResponse(
+        st.metrics.render(states, qlen, workers), media_type="text/plain; version=0.0.4"
+    )
+
+
+@router.get(
+    "/v1/workers",
+    response_model=WorkerList,
+    summary="RQ workers serving the stage queue, with their heartbeats",
+    responses=error_responses(),
+)
+async def workers(_owner: Owner, st: State) -> WorkerList:
+    return WorkerList(items=await run_in_threadpool(queueing.list_workers, st.rq, st.settings))

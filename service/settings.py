@@ -1,0 +1,159 @@
+"""Service settings (environment variables, prefix ``DM4D_``; ``REDIS_URL`` as is).
+
+Outside development mode the settings refuse insecure defaults: no API keys, CORS open to
+every origin, or short plain-text keys.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import AliasChoices, Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from api_schema import STAGE_NAMES
+
+DEFAULT_STAGE_TIMEOUTS: dict[str, int] = {
+    "preprocess": 900,
+    "coarse": 1800,
+    "refine": 4 * 3600,
+    "dynamic": 8 * 3600,
+    "export": 1800,
+}
+_NAME_RE = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+_HEX64_RE = re.compile(r"^[0-9a-f]{64}$")
+MIN_KEY_LENGTH = 16
+
+
+class SettingsError(ValueError):
+    """The settings are unsafe or inconsistent."""
+
+
+@dataclass(frozen=True)
+class ApiKey:
+    """An API key as held in memory: its owner name and the sha256 of the secret."""
+
+    owner: str
+    sha256: str
+    plain_length: int | None  # None when configured as a hash
+
+
+def hash_key(secret: str) -> str:
+    return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def parse_api_key(entry: str) -> ApiKey:
+    """``owner:secret``, ``owner:sha256:<hex>`` or a bare ``secret``."""
+    entry = entry.strip()
+    parts = entry.split(":")
+    if len(parts) == 3 and parts[1] == "sha256":
+        owner, _, digest = parts
+        if not _HEX64_RE.match(digest):
+            raise SettingsError(f"api key for {owner!r}: sha256 must be 64 lowercase hex digits")
+        key = ApiKey(owner, digest, None)
+    elif len(parts) >= 2 and _NAME_RE.match(parts[0]):
+        secret = entry.split(":", 1)[1]
+        key = ApiKey(parts[0], hash_key(secret), len(secret))
+    else:
+        digest = hash_key(entry)
+        key = ApiKey(f"key-{digest[:8]}", digest, len(entry))
+    if not _NAME_RE.match(key.owner):
+        raise SettingsError(f"api key owner must match {_NAME_RE.pattern}, got {key.owner!r}")
+    if key.plain_length == 0:
+        raise SettingsError(f"api key for {key.owner!r} is empty")
+    return key
+
+
+class ServiceSettings(BaseSettings):
+    """Everything the API process reads from its environment."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="DM4D_", extra="ignore", frozen=True, populate_by_name=True
+    )
+
+    mode: Literal["development", "production"] = Field(
+        default="production", description="'development' relaxes the safety checks below"
+    )
+    redis_url: str = Field(
+        default="redis://localhost:6379/0",
+        validation_alias=AliasChoices("REDIS_URL", "DM4D_REDIS_URL"),
+    )
+    data_dir: Path = Field(
+        default=Path("dm4d-data"), description="job folders live in <data_dir>/jobs"
+    )
+    api_keys: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="comma-separated 'owner:secret', 'owner:sha256:<hex>' or bare secrets",
+    )
+    max_upload_bytes: int = Field(default=512 * 1024 * 1024, ge=1)
+    max_frames: int = Field(default=256, ge=1, description="largest n_frames a job may ask for")
+    max_input_frames: int = Field(default=20_000, ge=1, description="longest accepted input video")
+    max_active_jobs_per_key: int = Field(default=4, ge=1)
+    cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    queue: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
+    key_prefix: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
+    stages: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: [str(s) for s in STAGE_NAMES]
+    )
+    stage_timeouts: dict[str, int] = Field(default_factory=lambda: dict(DEFAULT_STAGE_TIMEOUTS))
+    retry_max: int = Field(default=3, ge=1, le=20)
+    retry_intervals: Annotated[list[int], NoDecode] = Field(default_factory=lambda: [2, 10, 30])
+    events_keepalive_s: float = Field(default=15.0, gt=0)
+    events_block_ms: int = Field(default=5000, ge=10)
+    dashboard: bool = True
+
+    @field_validator("api_keys", "cors_origins", "stages", mode="before")
+    @classmethod
+    def _split_csv(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            return [s.strip() for s in v.split(",") if s.strip()]
+        return v
+
+    @field_validator("retry_intervals", mode="before")
+    @classmethod
+    def _split_ints(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            return [int(s) for s in v.split(",") if s.strip()]
+        return v
+
+    @field_validator("stages")
+    @classmethod
+    def _known_stages(cls, v: list[str]) -> list[str]:
+        unknown = [s for s in v if s not in STAGE_NAMES]
+        if unknown or not v:
+            raise ValueError(f"stages must be a non-empty subset of {STAGE_NAMES}, got {v}")
+        return [s for s in STAGE_NAMES if s in v]
+
+    @model_validator(mode="after")
+    def _refuse_insecure(self) -> ServiceSettings:
+        keys = [parse_api_key(k) for k in self.api_keys]  # raises on malformed entries
+        if self.mode == "development":
+            return self
+        if not keys:
+            raise SettingsError(
+                "no API keys configured (DM4D_API_KEYS); refusing to start outside "
+                "development mode (set DM4D_MODE=development for a local trial)"
+            )
+        short = [k.owner for k in keys if k.plain_length is not None and k.plain_length < 16]
+        if short:
+            raise SettingsError(
+                f"API keys of {short} are shorter than {MIN_KEY_LENGTH} characters; "
+                "use long random keys (or their sha256) outside development mode"
+            )
+        if "*" in self.cors_origins:
+            raise SettingsError("CORS origin '*' is not allowed outside development mode")
+        return self
+
+    def parsed_keys(self) -> list[ApiKey]:
+        return [parse_api_key(k) for k in self.api_keys]
+
+    @property
+    def jobs_dir(self) -> Path:
+        return self.data_dir / "jobs"
+
+    def stage_timeout(self, stage: str) -> int:
+        return int(self.stage_timeouts.get(stage, DEFAULT_STAGE_TIMEOUTS.get(stage, 3600)))

@@ -1,0 +1,153 @@
+"""The contract models and the Redis record codec."""
+
+from __future__ import annotations
+
+import json
+import time
+from datetime import UTC, datetime
+
+import pytest
+from pydantic import ValidationError
+
+from api_schema import (
+    ArtifactEvent,
+    ArtifactPublic,
+    ErrorBody,
+    EventAdapter,
+    InputInfo,
+    JobOptions,
+    JobState,
+    LogEvent,
+    ProgressEvent,
+    RetryingEvent,
+    StageFinishedEvent,
+    StageStartedEvent,
+    StatusEvent,
+)
+from api_schema.store import (
+    JobRecord,
+    decode_event,
+    encode_event,
+    is_job_id,
+    is_stream_id,
+    new_job_id,
+    stream_id_after,
+    transition_argv,
+)
+
+T = datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC)
+
+
+def test_every_event_type_round_trips_through_the_stream_encoding() -> None:
+    art = ArtifactPublic(
+        name="export/result.usdc",
+        stage="export",
+        size_bytes=5,
+        media_type="application/octet-stream",
+        url="/x",
+    )
+    samples = [
+        StatusEvent(
+            job_id="j",
+            time=T,
+            state=JobState.failed,
+            stage="refine",
+            progress=0.5,
+            error=ErrorBody(code="stage_failed", message="m", detail={"k": 1}),
+        ),
+        StageStartedEvent(job_id="j", time=T, stage="coarse", attempt=2, resumed_from_step=40),
+        StageFinishedEvent(job_id="j", time=T, stage="coarse", skipped=True, seconds=0.0),
+        ProgressEvent(
+            job_id="j",
+            time=T,
+            stage="refine",
+            step=3,
+            total=9,
+            progress=0.4,
+            losses={"rgb": 0.25},
+            eta_s=1.5,
+        ),
+        ArtifactEvent(job_id="j", time=T, artifact=art),
+        RetryingEvent(
+            job_id="j",
+            time=T,
+            stage="dynamic",
+            attempt=2,
+            resumed_from_step=None,
+            reason="worker_lost",
+        ),
+        LogEvent(job_id="j", time=T, stage=None, level="warning", message="hello"),
+    ]
+    for i, ev in enumerate(samples):
+        etype, data = encode_event(ev)
+        assert etype == ev.type and "id" not in json.loads(data)
+        back = decode_event(f"{1000 + i}-0", {"type": etype, "data": data})
+        assert type(back) is type(ev) and back.id == f"{1000 + i}-0"
+        assert back.model_dump(exclude={"id"}) == ev.model_dump(exclude={"id"})
+    with pytest.raises(ValidationError):
+        EventAdapter.validate_python({"type": "teleport", "job_id": "j", "time": T.isoformat()})
+
+
+def test_job_options_bounds_and_unknown_keys() -> None:
+    assert JobOptions().preset == "preview"
+    for bad in (
+        {"n_frames": 0},
+        {"n_frames": 513},
+        {"resolution": 31},
+        {"refine_steps": -1},
+        {"batch": "has space"},
+        {"until": "paint"},
+        {"preset": "fast"},
+        {"colour": 1},
+    ):
+        with pytest.raises(ValidationError):
+            JobOptions.model_validate(bad)
+    opts = JobOptions.model_validate({"n_frames": 512, "until": "refine", "batch": "b-1.x"})
+    assert opts.n_frames == 512 and opts.until == "refine"
+
+
+def test_record_hash_round_trip() -> None:
+    rec = JobRecord(
+        id=new_job_id(),
+        owner="alice",
+        stages=["preprocess", "coarse"],
+        options=JobOptions(n_frames=4, batch="b"),
+        input=InputInfo(filename="a.mp4", size_bytes=3, kind="video", frames=4, width=2, height=2),
+        created_at=T,
+        updated_at=T,
+        error=ErrorBody(code="x", message="y"),
+        rq_ids=["r1"],
+        cancel_requested=True,
+        cancel_requested_at=12.5,
+        step=3,
+        total=9,
+    )
+    raw = rec.to_hash()
+    assert all(isinstance(v, str) for v in raw.values())
+    assert raw["cancel_requested"] == "1" and raw["state"] == "queued"
+    assert JobRecord.from_hash(raw) == rec
+    # fields written later by other processes (and unknown ones) decode too
+    raw.update({"attempt:coarse": "2", "started_at": "", "stage": "coarse"})
+    back = JobRecord.from_hash(raw)
+    assert back.stage == "coarse" and back.started_at is None and back.batch == "b"
+
+
+def test_ids() -> None:
+    a = new_job_id(1_700_000_000.0)
+    b = new_job_id(1_700_000_000.001)
+    assert is_job_id(a) and a[:11] < b[:11] and len(a) == 23
+    assert not is_job_id("../etc") and not is_job_id(a.upper())
+    ids = [new_job_id() for _ in range(5)]
+    time.sleep(0.002)
+    assert new_job_id() > max(ids)
+    assert stream_id_after("10-1", "10-0") and stream_id_after("11-0", "10-9")
+    assert not stream_id_after("10-0", "10-0") and stream_id_after("2-0", "0")
+    assert is_stream_id("1700000000000-3") and is_stream_id("0") and not is_stream_id("1-x")
+    assert not is_stream_id("$") and not is_stream_id("")
+
+
+def test_transition_argv_layout() -> None:
+    ev = LogEvent(job_id="j", time=T, message="m")
+    argv = transition_argv(JobState.running, "*", ev, {"stage": "coarse"})
+    assert argv[:3] == ["running", "*", "log"] and argv[5:] == ["stage", "coarse"]
+    assert transition_argv(None, "any", None)[:4] == ["", "any", "", ""]

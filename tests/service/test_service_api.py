@@ -1,0 +1,326 @@
+"""The REST API against a real redis-server (no worker): create/get/list/cancel/retry/
+delete, idempotency, limits, every documented bad-input code, ownership, path traversal,
+Range downloads, error bodies."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import redis
+from svc_stack import ALICE, BOB, Stack
+from websockets.exceptions import ConnectionClosedError
+from websockets.sync.client import connect
+
+from api_schema.store import JobRecord, Keys
+from worker.store import WorkerStore
+
+pytestmark = pytest.mark.redis
+
+
+def post(
+    c: httpx.Client,
+    video: Path | None,
+    options: Any = None,
+    headers: dict[str, str] | None = None,
+    name: str | None = None,
+) -> httpx.Response:
+    files = {"video": (name or video.name, video.read_bytes(), "video/mp4")} if video else None
+    data = {"options": options if isinstance(options, str) else json.dumps(options or {})}
+    if files is None:
+        return c.post("/v1/jobs", data=data, files={"other": ("x.txt", b"x")}, headers=headers)
+    return c.post("/v1/jobs", files=files, data=data, headers=headers)
+
+
+def assert_error(r: httpx.Response, status: int, code: str) -> dict[str, Any]:
+    assert r.status_code == status, (r.status_code, r.text)
+    body = r.json()
+    assert set(body) == {"code", "message", "detail"} and body["code"] == code, body
+    assert isinstance(body["message"], str) and body["message"]
+    return body
+
+
+def worker_store(stack: Stack) -> WorkerStore:
+    return WorkerStore(redis.Redis.from_url(stack.redis_url, decode_responses=True), Keys())
+
+
+def test_health_ready_metrics_workers(stack: Stack) -> None:
+    with stack.client(None) as c:
+        assert c.get("/healthz").json() == {"status": "ok"}
+        ready = c.get("/readyz").json()
+        assert ready["status"] == "ready" and ready["redis_ms"] >= 0
+        assert_error(c.get("/v1/workers"), 401, "unauthorized")
+        text = c.get("/metrics").text
+    assert 'dm4d_jobs{state="queued"} 0' in text
+    assert 'dm4d_http_requests_total{method="GET",route="/healthz",status="200"} 1' in text
+    assert "dm4d_workers 0" in text and "dm4d_queue_length 0" in text
+    with stack.client() as c:
+        assert c.get("/v1/workers").json() == {"items": []}
+
+
+def test_auth_required_and_keys_checked(stack: Stack, videos: dict[str, Path]) -> None:
+    with stack.client(None) as c:
+        r = assert_error(c.get("/v1/jobs"), 401, "unauthorized")
+        assert r["detail"] is None
+        assert c.get("/v1/jobs").headers["www-authenticate"] == "Bearer"
+    with stack.client("not-a-key") as c:
+        assert_error(c.get("/v1/jobs"), 401, "unauthorized")
+        assert_error(post(c, videos["good"]), 401, "unauthorized")
+    assert not (stack.data_dir / "jobs").exists() or not any((stack.data_dir / "jobs").iterdir())
+
+
+def test_create_get_list_paginate_filter(stack: Stack, videos: dict[str, Path]) -> None:
+    with stack.client() as c:
+        ids = []
+        for i in range(3):
+            r = post(c, videos["good"], {"batch": "b1" if i < 2 else None, "refine_steps": 7})
+            assert r.status_code == 201 and r.headers["location"] == f"/v1/jobs/{r.json()['id']}"
+            ids.append(r.json()["id"])
+        job = c.get(f"/v1/jobs/{ids[0]}").json()
+        assert job["state"] == "queued" and job["options"]["refine_steps"] == 7
+        assert job["input"] == {
+            "filename": "clip.mp4",
+            "size_bytes": videos["good"].stat().st_size,
+            "kind": "video",
+            "frames": 12,
+            "width": 64,
+            "height": 48,
+            "fps": 12.0,
+            "codec": "h264",
+        }
+        assert "owner" not in job and job["stages"][-1] == "export"
+        assert job["last_event_id"] and job["events_url"] == f"/v1/jobs/{ids[0]}/events"
+        page1 = c.get("/v1/jobs", params={"limit": 2}).json()
+        assert [j["id"] for j in page1["items"]] == ids[::-1][:2]  # newest first
+        page2 = c.get("/v1/jobs", params={"limit": 2, "cursor": page1["next_cursor"]}).json()
+        assert [j["id"] for j in page2["items"]] == [ids[0]] and page2["next_cursor"] is None
+        batch = c.get("/v1/jobs", params={"batch": "b1"}).json()
+        assert sorted(j["id"] for j in batch["items"]) == sorted(ids[:2])
+        assert len(c.get("/v1/jobs", params={"state": "queued"}).json()["items"]) == 3
+        assert c.get("/v1/jobs", params={"state": "succeeded"}).json()["items"] == []
+        events = c.get(f"/v1/jobs/{ids[0]}/events/history").json()
+        assert [e["type"] for e in events["items"]] == ["status"] and not events["terminal"]
+        assert events["items"][0]["state"] == "queued"
+        assert (stack.data_dir / "jobs" / ids[0] / "input" / "clip.mp4").read_bytes() == videos[
+            "good"
+        ].read_bytes()
+    with stack.client(BOB) as c:
+        assert c.get("/v1/jobs").json() == {"items": [], "next_cursor": None}
+
+
+def test_idempotency_key(stack: Stack, videos: dict[str, Path]) -> None:
+    with stack.client() as c:
+        a = post(c, videos["good"], {}, headers={"Idempotency-Key": "k-1"})
+        b = post(c, videos["good"], {}, headers={"Idempotency-Key": "k-1"})
+        assert a.status_code == 201 and b.status_code == 200
+        assert b.headers["idempotent-replayed"] == "true" and a.json()["id"] == b.json()["id"]
+        other = post(c, videos["good"], {}, headers={"Idempotency-Key": "k-2"})
+        assert other.status_code == 201 and other.json()["id"] != a.json()["id"]
+        assert len(c.get("/v1/jobs").json()["items"]) == 2
+    with stack.client(BOB) as c:  # keys are per owner
+        r = post(c, videos["good"], {}, headers={"Idempotency-Key": "k-1"})
+        assert r.status_code == 201 and r.json()["id"] != a.json()["id"]
+    with stack.client() as c:  # a rejected upload does not burn its key
+        assert post(c, videos["empty"], {}, headers={"Idempotency-Key": "k-3"}).status_code == 422
+        assert post(c, videos["good"], {}, headers={"Idempotency-Key": "k-3"}).status_code == 201
+
+
+def test_bad_inputs_have_their_codes_and_leave_other_jobs_untouched(
+    stack: Stack, videos: dict[str, Path]
+) -> None:
+    with stack.client() as c:
+        good = post(c, videos["good"], {"n_frames": 8}).json()
+        before = c.get(f"/v1/jobs/{good['id']}").json()
+        events_before = c.get(f"/v1/jobs/{good['id']}/events/history").json()
+        assert_error(post(c, videos["text"]), 415, "not_a_video")
+        assert_error(post(c, videos["truncated"]), 422, "truncated_video")
+        assert_error(post(c, videos["empty"]), 422, "empty_upload")
+        big = assert_error(post(c, videos["big"]), 413, "upload_too_large")
+        assert big["detail"] == {"max_bytes": 300_000}
+        for bad in ({"n_frames": 0}, {"resolution": 4096}, {"colour": "red"}, {"n_frames": 65}):
+            body = assert_error(post(c, videos["good"], bad), 422, "invalid_options")
+            assert body["detail"]["errors"][0]["loc"]
+        assert_error(post(c, videos["good"], "{not json"), 422, "invalid_options")
+        assert_error(post(c, None, {}), 422, "missing_video")
+        assert_error(c.post("/v1/jobs", json={"video": "x"}), 415, "unsupported_media_type")
+        assert_error(c.get("/v1/jobs/0123456789abcdef0123456"), 404, "job_not_found")
+        assert_error(c.get("/v1/jobs/../../etc/passwd"), 404, "not_found")
+        assert_error(c.post("/v1/jobs/not-an-id/cancel"), 404, "job_not_found")
+        # path traversal in artifact names (the raw paths keep their escapes on the wire)
+        job_url = f"/v1/jobs/{good['id']}/artifacts/"
+        for raw in ("..%2F..%2F..%2Fetc%2Fpasswd", "%2e%2e/input/clip.mp4", "a/%2E%2E/%2E%2E/x"):
+            r = c.get(httpx.URL(stack.api.url + job_url + raw))
+            assert_error(r, 400, "invalid_artifact_name")
+        assert_error(c.get(job_url + "input/clip.mp4"), 404, "artifact_not_found")
+        assert_error(c.get(job_url + ".hidden"), 400, "invalid_artifact_name")
+    with stack.client(BOB) as c:  # another key's job does not exist for this key
+        jid = good["id"]
+        assert_error(c.get(f"/v1/jobs/{jid}"), 404, "job_not_found")
+        assert_error(c.post(f"/v1/jobs/{jid}/cancel"), 404, "job_not_found")
+        assert_error(c.post(f"/v1/jobs/{jid}/retry"), 404, "job_not_found")
+        assert_error(c.delete(f"/v1/jobs/{jid}"), 404, "job_not_found")
+        assert_error(c.get(f"/v1/jobs/{jid}/artifacts"), 404, "job_not_found")
+        assert_error(c.get(f"/v1/jobs/{jid}/events/history"), 404, "job_not_found")
+        assert_error(c.get(f"/v1/jobs/{jid}/events/sse"), 404, "job_not_found")
+    with stack.client() as c:
+        assert c.get(f"/v1/jobs/{good['id']}").json() == before
+        assert c.get(f"/v1/jobs/{good['id']}/events/history").json() == events_before
+        assert [j["id"] for j in c.get("/v1/jobs").json()["items"]] == [good["id"]]
+        metrics = c.get("/metrics").text
+    assert os.listdir(stack.data_dir / "jobs") == [good["id"]]
+    assert 'dm4d_uploads_rejected_total{code="invalid_options"} 5' in metrics
+    assert 'dm4d_uploads_rejected_total{code="not_a_video"} 1' in metrics
+
+
+def test_websocket_errors(stack: Stack, videos: dict[str, Path]) -> None:
+    with stack.client() as c:
+        jid = post(c, videos["good"]).json()["id"]
+    base = f"ws://127.0.0.1:{stack.api.port}/v1/jobs"
+    cases = [
+        (f"{base}/{jid}/events", None, 4401),
+        (f"{base}/{jid}/events", BOB, 4404),
+        (f"{base}/{jid}/events?after=garbage", ALICE, 4400),
+        (f"{base}/0123456789abcdef0123456/events", ALICE, 4404),
+    ]
+    for url, key, code in cases:
+        headers = {"Authorization": f"Bearer {key}"} if key else {}
+        with pytest.raises(ConnectionClosedError) as exc:
+            with connect(url, additional_headers=headers) as ws:
+                ws.recv(timeout=5)
+        assert exc.value.rcvd is not None and exc.value.rcvd.code == code
+    # browsers cannot set headers: ?access_token= works for the websocket and SSE
+    with connect(f"{base}/{jid}/events?access_token={ALICE}") as ws:
+        first = json.loads(ws.recv(timeout=5))
+    assert first["type"] == "status" and first["state"] == "queued"
+
+
+def test_limits_cancel_retry_delete(stack: Stack, videos: dict[str, Path]) -> None:
+    s = worker_store(stack)
+    with stack.client() as c:
+        ids = [post(c, videos["good"]).json()["id"] for _ in range(4)]
+        limit = assert_error(post(c, videos["good"]), 429, "too_many_jobs")
+        assert limit["detail"] == {"limit": 4}
+        assert_error(c.delete(f"/v1/jobs/{ids[0]}"), 409, "job_active")
+        assert_error(c.post(f"/v1/jobs/{ids[0]}/retry"), 409, "job_not_retryable")
+        r = c.post(f"/v1/jobs/{ids[0]}/cancel")  # nothing started: canceled at once
+        assert r.status_code == 200 and r.json()["state"] == "canceled"
+        hist = c.get(f"/v1/jobs/{ids[0]}/events/history").json()
+        assert hist["terminal"] and hist["items"][-1]["state"] == "canceled"
+        q = redis.Redis.from_url(stack.redis_url)
+        rq_ids = JobRecord.from_hash(s.r.hgetall(f"dm4d:job:{ids[0]}")).rq_ids  # type: ignore[arg-type]
+        assert len(rq_ids) == 5 and all(
+            q.hget(f"rq:job:{rid}", "status") == b"canceled" for rid in rq_ids
+        )
+        assert post(c, videos["good"]).status_code == 201  # the slot is free again
+        assert_error(post(c, videos["good"]), 429, "too_many_jobs")
+        c.post(f"/v1/jobs/{ids[1]}/cancel")
+        r = c.post(f"/v1/jobs/{ids[0]}/retry")
+        assert r.status_code == 200 and r.json()["state"] == "queued" and r.json()["error"] is None
+        rec = JobRecord.from_hash(s.r.hgetall(f"dm4d:job:{ids[0]}"))  # type: ignore[arg-type]
+        assert rec.generation == 2 and rec.rq_ids[0] == f"dm4d-{ids[0]}-g2-preprocess"
+        assert q.hget(f"rq:job:{rec.rq_ids[0]}", "status") == b"queued"
+        # succeeded jobs cannot be canceled; terminal jobs can be deleted with their files
+        done = JobRecord.from_hash(s.r.hgetall(f"dm4d:job:{ids[2]}"))  # type: ignore[arg-type]
+        from api_schema import JobState
+
+        assert s.finish(done, JobState.succeeded, "export", progress=1.0)
+        assert_error(c.post(f"/v1/jobs/{ids[2]}/cancel"), 409, "job_not_cancelable")
+        assert c.delete(f"/v1/jobs/{ids[2]}").status_code == 204
+        assert_error(c.get(f"/v1/jobs/{ids[2]}"), 404, "job_not_found")
+        assert not (stack.data_dir / "jobs" / ids[2]).exists()
+        states = {j["id"]: j["state"] for j in c.get("/v1/jobs").json()["items"]}
+        assert states[ids[0]] == "queued" and states[ids[1]] == "canceled" and ids[2] not in states
+        metrics = c.get("/metrics").text
+    assert 'dm4d_jobs{state="succeeded"} 0' in metrics  # deleted
+    assert 'dm4d_jobs{state="canceled"} 1' in metrics
+
+
+def test_range_downloads(stack: Stack, videos: dict[str, Path]) -> None:
+    from api_schema import ArtifactPublic
+
+    with stack.client() as c:
+        jid = post(c, videos["good"]).json()["id"]
+        data = os.urandom(1000)
+        out = stack.data_dir / "jobs" / jid / "export"
+        out.mkdir(parents=True)
+        (out / "result.usdc").write_bytes(data)
+        worker_store(stack).add_artifact(
+            jid,
+            ArtifactPublic(
+                name="export/result.usdc",
+                stage="export",
+                size_bytes=1000,
+                media_type="application/octet-stream",
+                url="",
+            ),
+        )
+        arts = c.get(f"/v1/jobs/{jid}/artifacts").json()["items"]
+        assert arts[0]["url"] == f"/v1/jobs/{jid}/artifacts/export/result.usdc"
+        url = arts[0]["url"]
+        full = c.get(url)
+        assert full.status_code == 200 and full.content == data
+        assert full.headers["content-length"] == "1000"
+        cases = {
+            "bytes=0-99": (206, data[:100], "bytes 0-99/1000"),
+            "bytes=-10": (206, data[-10:], "bytes 990-999/1000"),
+            "bytes=990-": (206, data[990:], "bytes 990-999/1000"),
+            "bytes=500-5000": (206, data[500:], "bytes 500-999/1000"),
+        }
+        for rng, (status, body, crange) in cases.items():
+            r = c.get(url, headers={"Range": rng})
+            assert (r.status_code, r.content, r.headers["content-range"]) == (status, body, crange)
+        for ignored in ("bytes=abc", "bytes=0-1,5-6", "items=0-3", "bytes=9-2"):
+            r = c.get(url, headers={"Range": ignored})
+            assert r.status_code == 200 and r.content == data
+        r = c.get(url, headers={"Range": "bytes=1000-"})
+        assert_error(r, 416, "range_not_satisfiable")
+        assert r.headers["content-range"] == "bytes */1000"
+
+
+def test_frame_archive_upload(stack: Stack, tmp_path: Path) -> None:
+    import cv2
+    import numpy as np
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for i, name in enumerate(["b/f2.png", "../../evil.png", "a/f1.png"]):
+            ok, png = cv2.imencode(".png", np.full((20, 30, 3), 40 * i, np.uint8))
+            zf.writestr(name, png.tobytes())
+        zf.writestr("readme.txt", "not a frame")
+    archive = tmp_path / "frames.zip"
+    archive.write_bytes(buf.getvalue())
+    with stack.client() as c:
+        r = post(c, archive)
+        assert r.status_code == 201, r.text
+        info = r.json()["input"]
+        assert (info["kind"], info["frames"], info["width"], info["height"]) == (
+            "frames",
+            3,
+            30,
+            20,
+        )
+        jid = r.json()["id"]
+        broken = tmp_path / "broken.zip"
+        broken.write_bytes(buf.getvalue()[:-40])
+        assert_error(post(c, broken), 422, "truncated_video")
+    folder = stack.data_dir / "jobs" / jid / "input" / "frames"
+    assert sorted(os.listdir(folder)) == ["000000.png", "000001.png", "000002.png"]
+    assert (
+        not (stack.data_dir / "evil.png").exists()
+        and not (stack.data_dir / "jobs" / "evil.png").exists()
+    )
+
+
+def test_error_bodies_for_framework_errors(stack: Stack) -> None:
+    with stack.client() as c:
+        body = assert_error(c.get("/v1/jobs", params={"limit": 0}), 422, "validation_error")
+        assert body["detail"]["errors"][0]["loc"] == ["query", "limit"]
+        assert_error(c.get("/v1/jobs", params={"state": "sleeping"}), 422, "validation_error")
+        assert_error(c.get("/no/such/route"), 404, "not_found")
+        assert_error(c.delete("/healthz"), 405, "method_not_allowed")

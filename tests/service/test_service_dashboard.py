@@ -1,0 +1,65 @@
+"""The dashboard in a real browser (Debian's chromium through Playwright): upload a video,
+watch it progress over the websocket, see it succeed, cancel another."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from svc_stack import ALICE, Stack
+
+pytestmark = [pytest.mark.redis, pytest.mark.browser]
+CHROMIUM = "/usr/bin/chromium"
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
+def test_dashboard_upload_progress_cancel(stack: Stack, videos: dict[str, Path]) -> None:
+    if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
+        pytest.skip("needs Chromium")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    stack.start_worker()
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        try:
+            page = browser.new_page()
+            page.goto(f"{stack.api.url}/#key={ALICE}")  # / redirects to /dashboard
+            assert page.title() == "dm4d — jobs"
+            assert "#key" not in page.url  # the key is moved out of the address bar
+            page.set_input_files("#file", str(videos["good"]))
+            page.fill("#refine_steps", "3")
+            page.fill("#dynamic_steps", "20")
+            page.fill("#name", "from the browser")
+            page.click("#submit")
+            row = page.locator("#jobs tbody tr").first
+            sync_api.expect(row.locator(".name")).to_have_text("from the browser")
+            sync_api.expect(row.locator(".state")).to_have_text("running", timeout=20_000)
+            sync_api.expect(row.locator(".state")).to_have_text("succeeded", timeout=30_000)
+            sync_api.expect(row.locator(".pct")).to_have_text(" 100%")
+            sync_api.expect(row.locator("button.download")).to_be_visible()
+            job_id = row.get_attribute("data-job-id")
+            # a second, long job: cancel it from the page
+            page.fill("#dynamic_steps", "5000")
+            page.click("#submit")
+            long_row = page.locator("#jobs tbody tr").first
+            sync_api.expect(long_row.locator(".state")).to_have_text("running", timeout=20_000)
+            long_row.locator("button.cancel").click()
+            sync_api.expect(long_row.locator(".state")).to_have_text("canceled", timeout=10_000)
+            # the page's key survives a reload (localStorage), and the list comes back
+            page.reload()
+            sync_api.expect(page.locator(f'tr[data-job-id="{job_id}"] .state')).to_have_text(
+                "succeeded"
+            )
+        finally:
+            browser.close()
+    with stack.client() as c:
+        states = sorted(j["state"] for j in c.get("/v1/jobs").json()["items"])
+    assert states == ["canceled", "succeeded"]

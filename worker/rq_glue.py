@@ -1,0 +1,161 @@
+"""RQ specifics: the worker class, the serializer, cancelling the rest of a chain.
+
+``Dm4dWorker`` differs from ``rq.Worker`` in three ways:
+
+- a started stage's registry entry expires ``heartbeat_s + heartbeat_grace_s`` after its
+  last heartbeat (stock RQ adds 60 s), so the reaper's ``StartedJobRegistry.cleanup()``
+  sees a dead worker's stage within seconds;
+- the work-horse asks the kernel to SIGKILL it when the worker process dies
+  (``prctl(PR_SET_PDEATHSIG)``): RQ puts the horse in its own process group, so killing
+  the worker's group would otherwise leave it running beside the retry;
+- a warm shutdown (first SIGTERM/SIGINT) is forwarded to the horse, which stops at the
+  next step, checkpoints and returns ``rq.Retry`` so the stage is requeued.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import logging
+import os
+import signal
+import sys
+from typing import Any
+
+import redis
+from rq import Queue, Retry, Worker
+from rq.exceptions import InvalidJobOperation, NoSuchJobError
+from rq.job import Job, JobStatus
+
+from worker.settings import WorkerSettings
+
+log = logging.getLogger(__name__)
+PR_SET_PDEATHSIG = 1
+
+
+class WorkHorseKilled(Exception):
+    """The work-horse died while its worker lived (e.g. the OOM killer)."""
+
+
+def _encode(obj: Any) -> Any:
+    if isinstance(obj, Retry):
+        return {"__rq_retry__": {"max": obj.max, "intervals": list(obj.intervals)}}
+    raise TypeError(f"cannot serialize {type(obj).__name__}")
+
+
+class JSONRetrySerializer:
+    """rq's JSON serializer plus ``rq.Retry`` return values (a requeue after shutdown).
+    Plain JSON on the wire, so jobs enqueued with ``rq.serializers.JSONSerializer`` by the
+    service load unchanged."""
+
+    @staticmethod
+    def dumps(obj: Any) -> bytes:
+        return json.dumps(obj, default=_encode).encode("utf-8")
+
+    @staticmethod
+    def loads(data: bytes) -> Any:
+        return json.loads(data.decode("utf-8"))
+
+
+def die_with_parent(expected_parent: int) -> None:
+    """SIGKILL this process when its parent dies (Linux); exit now if it already has."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+            log.warning("prctl(PR_SET_PDEATHSIG) failed: errno %d", ctypes.get_errno())
+    except OSError as exc:
+        log.warning("prctl unavailable: %s", exc)
+    if os.getppid() != expected_parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def _horse_sigterm(signum: int, frame: Any) -> None:
+    from worker.tasks import SHUTDOWN
+
+    SHUTDOWN.set()
+
+
+class Dm4dWorker(Worker):
+    heartbeat_grace_s = 4
+
+    def get_heartbeat_ttl(self, job: Job, working_time: float = 0.0) -> int:
+        return int(self.job_monitoring_interval + self.heartbeat_grace_s)
+
+    def setup_work_horse_signals(self) -> None:
+        super().setup_work_horse_signals()
+        die_with_parent(self._parent_pid)
+        signal.signal(signal.SIGTERM, _horse_sigterm)
+
+    def fork_work_horse(self, job: Job, queue: Queue) -> None:
+        self._parent_pid = os.getpid()
+        super().fork_work_horse(job, queue)
+
+    def subscribe(self) -> None:
+        # As rq's, but the pubsub thread wakes every second instead of every 60 s: rq's
+        # unsubscribe() joins that thread without a timeout, and with redis-py 8 an
+        # unsubscribed thread sleeps its full period first, so shutdown could hang 60 s.
+        self.pubsub = self.connection.pubsub()
+        self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
+        self.pubsub_thread = self.pubsub.run_in_thread(  # type: ignore[assignment]
+            sleep_time=1.0, daemon=True, exception_handler=self._pubsub_exception_handler
+        )
+
+    def handle_warm_shutdown_request(self) -> None:
+        super().handle_warm_shutdown_request()
+        if self.horse_pid:
+            try:
+                os.kill(self.horse_pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
+    def handle_work_horse_killed(self, job: Job, retpid: Any, ret_val: Any, rusage: Any) -> None:
+        super().handle_work_horse_killed(job, retpid, ret_val, rusage)
+        from worker.store import store_for
+        from worker.tasks import handle_failure
+
+        settings = WorkerSettings()
+        try:
+            handle_failure(
+                store_for(settings),
+                settings,
+                job,
+                WorkHorseKilled,
+                WorkHorseKilled(str(ret_val)),
+                None,
+            )
+        except Exception:
+            log.exception("recording the killed horse of %s failed", job.id)
+
+
+def make_worker(settings: WorkerSettings, conn: redis.Redis, name: str | None = None) -> Dm4dWorker:
+    Dm4dWorker.heartbeat_grace_s = settings.heartbeat_grace_s
+    return Dm4dWorker(
+        [settings.queue],
+        name=name,
+        connection=conn,
+        serializer=JSONRetrySerializer,
+        worker_ttl=settings.worker_ttl,
+        job_monitoring_interval=settings.heartbeat_s,
+    )
+
+
+def cancel_pending(conn: redis.Redis | None, rq_ids: list[str], settings: WorkerSettings) -> None:
+    """Cancel the chain's RQ jobs that have not started yet."""
+    if conn is None:
+        conn = redis.Redis.from_url(settings.redis_url)
+    for rid in rq_ids:
+        try:
+            job = Job.fetch(rid, connection=conn, serializer=JSONRetrySerializer)
+        except NoSuchJobError:
+            continue
+        if job.get_status(refresh=False) in (
+            JobStatus.QUEUED,
+            JobStatus.DEFERRED,
+            JobStatus.SCHEDULED,
+        ):
+            try:
+                job.cancel()
+            except InvalidJobOperation:
+                pass

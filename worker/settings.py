@@ -1,0 +1,53 @@
+"""Worker and reaper settings (environment variables, prefix ``DM4D_``; ``REDIS_URL``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import AliasChoices, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class WorkerSettings(BaseSettings):
+    model_config = SettingsConfigDict(
+        env_prefix="DM4D_", extra="ignore", frozen=True, populate_by_name=True
+    )
+
+    redis_url: str = Field(
+        default="redis://localhost:6379/0",
+        validation_alias=AliasChoices("REDIS_URL", "DM4D_REDIS_URL"),
+    )
+    data_dir: Path = Path("dm4d-data")
+    queue: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
+    key_prefix: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
+    stage_runner: Literal["pipeline", "stub"] = Field(
+        default="pipeline",
+        description="'pipeline' = pipeline.runner.run_stage; 'stub' = test stages",
+    )
+    heartbeat_s: int = Field(
+        default=2,
+        ge=1,
+        description="RQ job monitoring interval: how often a busy worker heartbeats",
+    )
+    heartbeat_grace_s: int = Field(
+        default=4,
+        ge=1,
+        description="a started stage is abandoned this long after its last heartbeat",
+    )
+    worker_ttl: int = Field(default=20, ge=2, description="an idle worker's key expires after this")
+    lease_ttl_s: float = Field(default=8.0, gt=0.5, description="per-job execution lease")
+    progress_interval_s: float = Field(
+        default=0.5, ge=0.0, description="min seconds between progress events"
+    )
+    stop_poll_s: float = Field(
+        default=0.25, ge=0.0, description="min seconds between cancel-flag reads"
+    )
+    reaper_interval_s: float = Field(default=2.0, gt=0.0)
+    cancel_grace_s: float = Field(
+        default=20.0, gt=0.0, description="the reaper kills a stage that ignores a cancel this long"
+    )
+
+    @property
+    def jobs_dir(self) -> Path:
+        return self.data_dir / "jobs"

@@ -1,0 +1,139 @@
+"""Stub stages for tests: the runner's signature and behaviour without the algorithm.
+
+``run_stage(job_dir, stage, config, *, sink, should_stop)`` works like
+``pipeline.runner.run_stage``: it skips a stage whose manifest matches (config hash and
+the previous stage's manifest), resumes from ``<stage>/checkpoint.json``, checkpoints
+every ``config.checkpoint_every`` steps and whenever ``should_stop()`` turns true (then
+raises ``StubInterrupted``), reports progress, and writes ``manifest.json`` last. The
+export stub writes a real (tiny) ``result.usdc``.
+
+Steps per stage: ``config.<stage>.steps`` where the section has one (refine, dynamic),
+else ``DM4D_STUB_STEPS``; each step sleeps ``DM4D_STUB_STEP_S``. Every executed step
+appends ``<pid> <time> <step>`` to ``<job_dir>/stub-trace/<stage>.log`` so tests can check
+that no stage ever ran in two processes at once.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+STAGE_ORDER = ("preprocess", "coarse", "refine", "dynamic", "export")
+CODE_VERSION = "stub-1"
+
+
+class StubInterrupted(Exception):
+    """should_stop() returned True; a checkpoint was written before raising."""
+
+
+@dataclass(frozen=True)
+class StubProgress:
+    stage: str
+    step: int
+    total: int
+    losses: dict[str, float] = field(default_factory=dict)
+    eta_s: float | None = None
+    preview_png: bytes | None = None
+
+
+def _atomic_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def _file_hash(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.exists() else ""
+
+
+def _steps(config: Any, stage: str) -> int:
+    section = getattr(config, stage, None)
+    steps = getattr(section, "steps", None)
+    if isinstance(steps, int):
+        return max(steps, 1)
+    return max(int(os.environ.get("DM4D_STUB_STEPS", "3")), 1)
+
+
+def _write_usd(path: Path) -> None:
+    from pxr import Usd, UsdGeom
+
+    tmp = path.with_name("result.partial.usdc")
+    stage = Usd.Stage.CreateNew(str(tmp))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    root = UsdGeom.Xform.Define(stage, "/Result")
+    stage.SetDefaultPrim(root.GetPrim())
+    mesh = UsdGeom.Mesh.Define(stage, "/Result/Mesh")
+    mesh.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 1, 0)])
+    mesh.CreateFaceVertexCountsAttr([3])
+    mesh.CreateFaceVertexIndicesAttr([0, 1, 2])
+    stage.GetRootLayer().Save()
+    del stage
+    os.replace(tmp, path)
+
+
+def run_stage(
+    job_dir: Path,
+    stage: str,
+    config: Any,
+    *,
+    sink: Any = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> Path:
+    if stage not in STAGE_ORDER:
+        raise ValueError(f"stage must be one of {STAGE_ORDER}, got {stage!r}")
+    stage_dir = job_dir / stage
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    prev = STAGE_ORDER[STAGE_ORDER.index(stage) - 1] if stage != "preprocess" else None
+    want = {
+        "stage": stage,
+        "config_hash": config.stage_hash(stage),
+        "input_hashes": {prev: _file_hash(job_dir / prev / "manifest.json")} if prev else {},
+        "code_version": CODE_VERSION,
+    }
+    manifest = stage_dir / "manifest.json"
+    if manifest.exists():
+        have = json.loads(manifest.read_text())
+        if all(have.get(k) == v for k, v in want.items()):
+            if sink is not None:
+                sink.stage_finished(stage, True, 0.0)
+            return stage_dir
+    total = _steps(config, stage)
+    every = max(int(getattr(config, "checkpoint_every", 10)), 1)
+    ckpt_path = stage_dir / "checkpoint.json"
+    start = 0
+    if ckpt_path.exists():
+        start = int(json.loads(ckpt_path.read_text())["step"])
+    trace_dir = job_dir / "stub-trace"
+    trace_dir.mkdir(exist_ok=True)
+    step_s = float(os.environ.get("DM4D_STUB_STEP_S", "0.02"))
+    t0 = time.monotonic()
+    if sink is not None:
+        sink.stage_started(stage, start)
+    fd = os.open(trace_dir / f"{stage}.log", os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        for step in range(start, total):
+            if should_stop is not None and should_stop():
+                _atomic_json(ckpt_path, {"step": step})
+                raise StubInterrupted(f"{stage} stopped at step {step}")
+            time.sleep(step_s)
+            os.write(fd, f"{os.getpid()} {time.time():.6f} {step}\n".encode())
+            if (step + 1) % every == 0 and step + 1 < total:
+                _atomic_json(ckpt_path, {"step": step + 1})
+            if sink is not None:
+                sink.progress(StubProgress(stage, step + 1, total, {"loss": 1.0 / (step + 2)}))
+    finally:
+        os.close(fd)
+    (stage_dir / f"{stage}.json").write_text(json.dumps({"stage": stage, "steps": total}))
+    if stage == "export":
+        _write_usd(stage_dir / "result.usdc")
+    _atomic_json(manifest, {**want, "seconds": time.monotonic() - t0, "finished_at": time.time()})
+    ckpt_path.unlink(missing_ok=True)
+    if sink is not None:
+        sink.stage_finished(stage, False, time.monotonic() - t0)
+    return stage_dir

@@ -12,7 +12,7 @@ import hashlib
 import json
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 PresetName = Literal["preview", "paper"]
 StageName = Literal["preprocess", "coarse", "refine", "dynamic", "export"]
@@ -60,13 +60,15 @@ class CoarseConfig(_Section):
     grid: int = Field(80, ge=16, le=1024, description="marching-cubes cells across the object")
     inflation: float = Field(1.0, gt=0, le=4, description="depth scale of the height field")
     smooth_iters: int = Field(8, ge=0, le=500, description="Taubin smoothing iterations")
-    target_faces: int = Field(4000, ge=100, le=2_000_000, description="faces after decimation")
+    target_faces: int = Field(
+        3000, ge=100, le=2_000_000, description="faces after decimation (6 Gaussians each)"
+    )
 
 
 class RefineConfig(_Section):
     """Static SuGaR refinement of the coarse mesh with surface-bound Gaussians."""
 
-    steps: int = Field(300, ge=0, le=100_000)
+    steps: int = Field(200, ge=0, le=100_000, description="Adam steps (paper 2000)")
     guidance: Literal["none", "zero123"] = Field(
         "none", description="SDS guidance (none = reference view only; zero123 not built yet)"
     )
@@ -95,15 +97,131 @@ class RefineConfig(_Section):
 
 
 class DynamicConfig(_Section):
-    """Dynamic stage: deformation graph, network, skinning, losses."""
+    """Dynamic stage (paper §3.3, docs/dynamic.md): appearance frozen, only motion learns.
 
-    steps: int = Field(300, ge=0, le=100_000)
+    Defaults are the CPU ``preview`` values; ``paper`` sets the paper's (see ``_PAPER``).
+    Loss terms are normalised so the weights do not depend on mesh resolution: image terms
+    are means over pixels (and sampled frames), ARAP is the dimensionless energy of
+    ``pipeline.losses.arap``, normal consistency is scaled by (edge_ref / mean rest edge)².
+    """
+
+    # deformation graph (built once on the refined mesh, cached in dynamic/graph.npz)
+    n_nodes: int = Field(
+        256, ge=2, le=100_000, description="control nodes, farthest-point samples (paper 1024)"
+    )
+    k: int = Field(4, ge=1, le=32, description="node neighbours per vertex (paper 4)")
+    graph: Literal["heat", "dijkstra", "euclidean"] = Field(
+        "heat",
+        description="neighbour metric: geodesic by the heat method (paper), geodesic by "
+        "augmented-edge Dijkstra (~10x faster, same neighbours up to near-ties), or "
+        "euclidean (the ablation)",
+    )
+    # deformation network Ψ(p, τ)
+    width: int = Field(128, ge=8, le=2048, description="MLP width (paper-preset 256)")
+    depth: int = Field(4, ge=2, le=16, description="MLP hidden layers (paper-preset 8)")
+    skips: tuple[int, ...] = Field(
+        (2,), description="hidden layers that re-inject the encoded input (paper-preset (4,))"
+    )
+    pos_freqs: int = Field(
+        6, ge=0, le=16, description="positional-encoding octaves of p (paper-preset 8)"
+    )
+    time_freqs: int = Field(
+        4, ge=0, le=16, description="positional-encoding octaves of τ (paper-preset 6)"
+    )
+    eta_bias_init: float = Field(
+        0.0, ge=-20, le=20, description="initial logit of the rigidity η (0 -> η = 0.5)"
+    )
+    skinning: Literal["lbs", "dqs", "hybrid"] = Field(
+        "hybrid", description="vertex skinning: the paper's adaptive hybrid, or LBS / DQS only"
+    )
+    # optimisation
+    steps: int = Field(300, ge=0, le=100_000, description="Adam steps (paper 2000)")
+    frames_per_step: int = Field(
+        3, ge=1, le=64, description="frames sampled per step, without replacement (paper 8)"
+    )
+    lr: float = Field(
+        1e-3,
+        gt=0,
+        le=1,
+        description="Adam learning rate of Ψ (paper 3.2e-4 over 2000 steps; the preview runs "
+        "~7x fewer steps and uses a ~3x larger rate)",
+    )
+    lr_final_factor: float = Field(
+        0.1, gt=0, le=1, description="the rate decays exponentially to this fraction"
+    )
+    time_warmup: float = Field(
+        0.3,
+        ge=0,
+        le=1,
+        description="fraction of the steps over which the sampled time window grows from the "
+        "first frames to all of them (a curriculum for large motions; 0 = off)",
+    )
+    resolution: int | None = Field(
+        None, ge=16, le=2048, description="training render side (None = preprocess resolution)"
+    )
+    backend: Literal["auto", "cpu", "reference", "cuda"] = Field(
+        "auto", description="renderer backend"
+    )
+    torch_threads: int = Field(
+        1,
+        ge=0,
+        le=256,
+        description="torch intra-op threads while the stage runs (0 = leave as is); the "
+        "per-step tensors are small, so on CPU one thread is faster than two",
+    )
+    # losses
+    guidance: Literal["none", "zero123"] = Field(
+        "none", description="SDS guidance on novel views (none = off; zero123 not built yet)"
+    )
+    w_ref: float = Field(5000.0, ge=0, description="reference RGB L2 weight (paper 5000)")
+    w_mask: float = Field(500.0, ge=0, description="reference mask L2 weight (paper 500)")
+    w_sds: float = Field(0.1, ge=0, description="SDS weight when guidance is on (paper 0.1)")
+    arap: bool = Field(True, description="use the ARAP term (ablation switch)")
+    w_arap: float = Field(5.0, ge=0, description="ARAP weight (paper: 1-10 by motion amplitude)")
+    arap_cotangent: Literal["clamped", "intrinsic_delaunay"] = Field(
+        "clamped", description="rest-pose cotangent weights of the ARAP term"
+    )
+    normal_consistency: bool = Field(True, description="use normal consistency (ablation)")
+    w_normal: float = Field(10.0, ge=0, description="normal-consistency weight (paper 10)")
+    normal_edge_ref: float = Field(
+        0.03,
+        gt=0,
+        description="edge length (world units) at which normal consistency is taken as is; "
+        "other meshes scale it by (normal_edge_ref / mean edge)², since 1 - cos of the "
+        "dihedral angle of a smooth surface grows with the edge length squared",
+    )
+
+    @field_validator("skips")
+    @classmethod
+    def _skips_inside(cls, v: tuple[int, ...], info: ValidationInfo) -> tuple[int, ...]:
+        depth = info.data.get("depth")
+        if depth is not None and any(not 0 < s < depth for s in v):
+            raise ValueError(f"skips must lie in (0, depth={depth}), got {list(v)}")
+        return tuple(v)
 
 
 class ExportConfig(_Section):
-    """Result files."""
+    """Result files (docs/results.md): result.usdc always, the rest as chosen here."""
 
-    usdz: bool = True
+    usdz: bool = Field(True, description="also package result.usdz (usdc + poster thumbnail)")
+    glb: bool = Field(True, description="also write result.glb (mesh morph targets, no splats)")
+    mesh_sequence: Literal["off", "obj", "ply"] = Field(
+        "off", description="also write frames/frame_%04d.<fmt>, one mesh file per frame"
+    )
+    guide_points: bool = Field(
+        False, description="add a guide-purpose Points copy of the splat centres (for DCC tools)"
+    )
+    preview: bool = Field(True, description="write preview.mp4 (reference beside input, turntable)")
+    preview_resolution: int = Field(
+        256, ge=16, le=2048, description="side of each preview/poster view in pixels"
+    )
+    turntable_frames: int = Field(
+        36, ge=0, le=3600, description="turntable frames at the end of preview.mp4 (0 = none)"
+    )
+    turntable_elevation: float = Field(
+        15.0, gt=-90, lt=90, description="camera elevation of the turntable and poster (degrees)"
+    )
+    crf: int = Field(20, ge=0, le=51, description="H.264 quality of preview.mp4 (lower = better)")
 
 
 class PipelineConfig(_Section):
@@ -167,7 +285,25 @@ _PAPER: dict[str, Any] = {
     "coarse.grid": 192,
     "coarse.target_faces": 20_000,
     "refine.steps": 2000,
+    # The reference implementation's static refine (sugar_static_refine.yaml): constant lrs.
+    "refine.lr_verts": 4.8e-4,
+    "refine.lr_scales": 5e-3,
+    "refine.lr_colors": 1e-3,
+    "refine.lr_opacity": 0.02,
+    "refine.lr_rotation": 1e-3,
+    "refine.lr_final_factor": 1.0,
+    "refine.opacity_init": 0.9,
     "dynamic.steps": 2000,
+    "dynamic.n_nodes": 1024,
+    "dynamic.width": 256,
+    "dynamic.depth": 8,
+    "dynamic.skips": [4],
+    "dynamic.pos_freqs": 8,
+    "dynamic.time_freqs": 6,
+    "dynamic.frames_per_step": 8,
+    "dynamic.lr": 3.2e-4,
+    "dynamic.lr_final_factor": 1.0,  # the paper states one rate and no schedule
+    "dynamic.time_warmup": 0.0,  # no curriculum in the paper
 }
 
 

@@ -7,6 +7,8 @@ import shutil
 
 import pytest
 
+# torch and numba each run an OpenMP pool; on 2 cores busy-waiting threads fight (3x slower).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".numba"))
 
 

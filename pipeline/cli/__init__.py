@@ -10,11 +10,16 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from importlib.metadata import entry_points
 
+# torch and numba each run an OpenMP pool; busy-waiting threads of one starve the other on
+# small machines (measured 2-3x slower refine steps). Must be set before torch is imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 # Subcommand modules, in the order ``dm4d --help`` lists them.
-_COMMANDS = ["synth", "run"]
+_COMMANDS = ["synth", "run", "render", "inspect", "export"]
 
 
 def build_parser() -> argparse.ArgumentParser:

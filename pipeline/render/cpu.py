@@ -1,0 +1,145 @@
+"""CPU fast path: Numba projection + tile rasteriser inside one ``torch.autograd.Function``.
+
+Forward: project (float64), sort visible Gaussians by depth, bin them into 16x16 tiles,
+rasterise. Backward: hand-written rasteriser backward to the screen-space parameters, then
+the hand-written projection backward to means, quaternions and scales. The torch twin of
+each step lives in ``projection.py`` / ``reference.py``; tests compare values and gradients.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from pipeline.render.projection import CameraArrays
+from pipeline.render.types import ALPHA_MAX, EPS2D, NEAR_PLANE, T_MIN, TILE
+
+_kernels = None
+
+
+def _k():
+    """The kernel module, imported (and compiled or loaded from cache) on first use."""
+    global _kernels
+    if _kernels is None:
+        from pipeline.render import cpu_kernels
+
+        if cpu_kernels.TILE != TILE:
+            raise RuntimeError("cpu_kernels.TILE must equal pipeline.render.types.TILE")
+        _kernels = cpu_kernels
+    return _kernels
+
+
+def _f64(t: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().numpy(), dtype=np.float64)
+
+
+def _cam_vector(cam: CameraArrays) -> np.ndarray:
+    v = np.empty(16)
+    v[0:9] = cam.viewmat[:3, :3].reshape(-1)
+    v[9:12] = cam.viewmat[:3, 3]
+    v[12:16] = (cam.fx, cam.fy, cam.cx, cam.cy)
+    return v
+
+
+class _RenderCPU(torch.autograd.Function):
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx,
+        means: Tensor,
+        quats: Tensor,
+        scales: Tensor,
+        opacities: Tensor,
+        colors: Tensor,
+        cam: CameraArrays,
+        background: np.ndarray,
+    ):
+        k = _k()
+        W, H = cam.width, cam.height
+        m, q, s, o, c = (_f64(t) for t in (means, quats, scales, opacities, colors))
+        camv = _cam_vector(cam)
+        params, boxes, visible = k.project_fwd(m, q, s, o, camv, W, H, NEAR_PLANE, EPS2D)
+        order = k.depth_order(params, visible)
+        # gather the visible Gaussians into depth order: tile lists then read forward
+        params_r, boxes_r, colors_r = params[order], boxes[order], c[order]
+        tiles_x = (W + TILE - 1) // TILE
+        tiles_y = (H + TILE - 1) // TILE
+        offsets, entries = k.bin_tiles(boxes_r, tiles_x, tiles_y)
+        rgb, depth, trans, last, used = k.rasterize_fwd(
+            params_r,
+            colors_r,
+            boxes_r,
+            offsets,
+            entries,
+            background,
+            W,
+            H,
+            tiles_x,
+            ALPHA_MAX,
+            T_MIN,
+        )
+        ctx.saved = (
+            (m, q, s, camv, visible, order),
+            (params_r, colors_r, boxes_r, offsets, entries, trans, last, used),
+        )
+        ctx.meta = (W, H, tiles_x, background, colors.dtype)
+        dt = colors.dtype
+        return (
+            torch.from_numpy(rgb).to(dt),
+            torch.from_numpy(1.0 - trans)[..., None].to(dt),
+            torch.from_numpy(depth)[..., None].to(dt),
+        )
+
+    @staticmethod
+    def backward(ctx, g_rgb: Tensor, g_alpha: Tensor, g_depth: Tensor):  # type: ignore[override]
+        k = _k()
+        (m, q, s, camv, visible, order), raster = ctx.saved
+        params_r, colors_r, boxes_r, offsets, entries, trans, last, used = raster
+        W, H, tiles_x, background, dt = ctx.meta
+        row_start = np.zeros(used.shape[0] + 1, np.int64)
+        np.cumsum(used, out=row_start[1:])
+        per_entry = k.rasterize_bwd(
+            params_r,
+            colors_r,
+            boxes_r,
+            offsets,
+            entries,
+            background,
+            W,
+            H,
+            tiles_x,
+            ALPHA_MAX,
+            trans,
+            last,
+            row_start,
+            _f64(g_rgb),
+            _f64(g_depth[..., 0]),
+            _f64(g_alpha[..., 0]),
+        )
+        g2d = np.zeros((m.shape[0], per_entry.shape[1]))
+        g2d[order] = k.reduce_entry_grads(per_entry, row_start, offsets, entries, order.shape[0])
+        g_means, g_quats, g_scales = k.project_bwd(m, q, s, camv, W, H, EPS2D, visible, g2d)
+        out = [
+            torch.from_numpy(a).to(dt)
+            for a in (g_means, g_quats, g_scales, g2d[:, 5], g2d[:, k.N_GEOM :])
+        ]
+        return (*out, None, None)
+
+
+def render_cpu(
+    means: Float[Tensor, "N 3"],
+    quats_wxyz: Float[Tensor, "N 4"],
+    scales: Float[Tensor, "N 3"],
+    opacities: Float[Tensor, " N"],
+    colors: Float[Tensor, "N C"],
+    cam: CameraArrays,
+    background: Float[Tensor, " C"] | None,
+) -> tuple[Float[Tensor, "H W C"], Float[Tensor, "H W 1"], Float[Tensor, "H W 1"]]:
+    """(rgb, alpha, depth) images, same semantics and dtype as the reference."""
+    bg = (
+        np.zeros(colors.shape[1])
+        if background is None
+        else np.ascontiguousarray(background.detach().cpu().numpy(), dtype=np.float64)
+    )
+    return _RenderCPU.apply(means, quats_wxyz, scales, opacities, colors, cam, bg)

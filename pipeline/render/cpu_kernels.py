@@ -1,0 +1,588 @@
+"""Numba kernels of the CPU renderer: projection, tile binning, rasterisation, backwards.
+
+Imported lazily by ``pipeline.render.cpu`` (importing numba costs ~0.5 s). Every kernel is
+compiled once and cached on disk (``cache=True``; ``NUMBA_CACHE_DIR`` moves the cache).
+All arithmetic is float64 whatever the caller's dtype: the keep/skip decisions (power
+threshold, boxes, depth order) are then the reference's up to ~1e-15, so both backends
+composite the same (Gaussian, pixel) pairs.
+
+Data layout:
+- ``cam`` float64 [16]: R (9, row-major), t (3), fx, fy, cx, cy;
+- ``params`` [N, 8]: (mx, my, a, b, c, opacity, power_min, depth) per Gaussian, where
+  (a, b, c) is the conic Σ₂⁻¹ = [[a, b], [b, c]] and power_min = -ln(255·opacity);
+- ``boxes`` [N, 4] int32 half-open pixel index ranges (x0, x1, y0, y1);
+- the rasteriser sees the visible Gaussians gathered into depth order (rows of ``params``,
+  ``colors`` and ``boxes`` are ranks), so a tile list is an increasing run of ranks and its
+  reads go forward through memory;
+- tile lists: ``offsets`` [tiles + 1], ``entries`` [E] ranks front to back.
+
+Rasterisation walks each tile Gaussian by Gaussian, visiting only the pixels of the
+Gaussian's box inside the tile. Pixels carry a transmittance and a "done" flag, rows a
+count of live pixels (rows without any are skipped), and a tile stops when all its pixels
+are done.
+The backward walks the same lists back to front, recovering T_i = T_{i+1} / (1 - alpha_i)
+from the final transmittance. Gradients go into one row per processed tile entry
+(no write races), summed per Gaussian by ``reduce_entry_grads``: results do not depend on
+the thread count.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+TILE = 16
+TILE_PIX = TILE * TILE
+N_GEOM = 7  # per-entry gradient columns before the colours: mx, my, a, b, c, opacity, depth
+
+
+@nb.njit(cache=True, parallel=True)
+def project_fwd(means, quats, scales, opacities, cam, width, height, near, eps2d):
+    """Screen-space parameters, boxes and a visibility flag per Gaussian (float64)."""
+    n = means.shape[0]
+    params = np.zeros((n, 8))
+    boxes = np.zeros((n, 4), np.int32)
+    visible = np.zeros(n, np.bool_)
+    fx, fy, cx, cy = cam[12], cam[13], cam[14], cam[15]
+    lxp = (width - cx) / fx + 0.3 * (0.5 * width / fx)
+    lxn = cx / fx + 0.3 * (0.5 * width / fx)
+    lyp = (height - cy) / fy + 0.3 * (0.5 * height / fy)
+    lyn = cy / fy + 0.3 * (0.5 * height / fy)
+    lim = float(max(width, height) + 2)
+    for i in nb.prange(n):
+        m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
+        x = cam[0] * m0 + cam[1] * m1 + cam[2] * m2 + cam[9]
+        y = cam[3] * m0 + cam[4] * m1 + cam[5] * m2 + cam[10]
+        z = cam[6] * m0 + cam[7] * m1 + cam[8] * m2 + cam[11]
+        params[i, 7] = z
+        opa = opacities[i]
+        params[i, 5] = opa
+        params[i, 6] = -math.log(255.0 * opa) if opa > 0 else np.inf
+        if z < near or opa * 255.0 < 1.0:
+            continue
+        rz = 1.0 / z
+        u = fx * x * rz + cx
+        v = fy * y * rz + cy
+        xr = min(max(x * rz, -lxn), lxp)
+        yr = min(max(y * rz, -lyn), lyp)
+        j00 = fx * rz
+        j02 = -fx * xr * rz
+        j11 = fy * rz
+        j12 = -fy * yr * rz
+        # T = J R (2x3)
+        t00 = j00 * cam[0] + j02 * cam[6]
+        t01 = j00 * cam[1] + j02 * cam[7]
+        t02 = j00 * cam[2] + j02 * cam[8]
+        t10 = j11 * cam[3] + j12 * cam[6]
+        t11 = j11 * cam[4] + j12 * cam[7]
+        t12 = j11 * cam[5] + j12 * cam[8]
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _quat_matrix(quats, i)
+        s0, s1, s2 = scales[i, 0], scales[i, 1], scales[i, 2]
+        # A = T Rq S (2x3)
+        a00 = (t00 * r00 + t01 * r10 + t02 * r20) * s0
+        a01 = (t00 * r01 + t01 * r11 + t02 * r21) * s1
+        a02 = (t00 * r02 + t01 * r12 + t02 * r22) * s2
+        a10 = (t10 * r00 + t11 * r10 + t12 * r20) * s0
+        a11 = (t10 * r01 + t11 * r11 + t12 * r21) * s1
+        a12 = (t10 * r02 + t11 * r12 + t12 * r22) * s2
+        s00 = a00 * a00 + a01 * a01 + a02 * a02 + eps2d
+        s01 = a00 * a10 + a01 * a11 + a02 * a12
+        s11 = a10 * a10 + a11 * a11 + a12 * a12 + eps2d
+        det = s00 * s11 - s01 * s01
+        ca = s11 / det
+        cb = -s01 / det
+        cc = s00 / det
+        params[i, 0] = u
+        params[i, 1] = v
+        params[i, 2] = ca
+        params[i, 3] = cb
+        params[i, 4] = cc
+        r2 = -2.0 * params[i, 6]
+        detc = max(ca * cc - cb * cb, 1e-300)
+        hx = math.sqrt(r2 * cc / detc) * (1 + 1e-4) + 1e-4
+        hy = math.sqrt(r2 * ca / detc) * (1 + 1e-4) + 1e-4
+        if not (math.isfinite(u) and math.isfinite(v) and math.isfinite(hx) and math.isfinite(hy)):
+            continue
+        bx0 = min(max(math.ceil(min(max(u - hx - 0.5, -1.0), lim)), 0), width)
+        bx1 = min(max(math.floor(min(max(u + hx - 0.5, -2.0), lim)) + 1, 0), width)
+        by0 = min(max(math.ceil(min(max(v - hy - 0.5, -1.0), lim)), 0), height)
+        by1 = min(max(math.floor(min(max(v + hy - 0.5, -2.0), lim)) + 1, 0), height)
+        if bx0 < bx1 and by0 < by1:
+            boxes[i, 0] = bx0
+            boxes[i, 1] = bx1
+            boxes[i, 2] = by0
+            boxes[i, 3] = by1
+            visible[i] = True
+    return params, boxes, visible
+
+
+@nb.njit(cache=True, inline="always")
+def _quat_matrix(quats, i):  # pragma: no cover - compiled
+    qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
+    inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    w, x, y, z = qw * inv, qx * inv, qy * inv, qz * inv
+    return (
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - w * z),
+        2 * (x * z + w * y),
+        2 * (x * y + w * z),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - w * x),
+        2 * (x * z - w * y),
+        2 * (y * z + w * x),
+        1 - 2 * (x * x + y * y),
+    )
+
+
+@nb.njit(cache=True, parallel=True)
+def project_bwd(means, quats, scales, cam, width, height, eps2d, visible, g2d):
+    """Gradients of means, quats and scales from those of (mx, my, a, b, c, depth).
+
+    ``g2d`` has columns (mx, my, a, b, c, -, depth) as produced by ``reduce_entry_grads``.
+    Recomputes the forward per Gaussian, then applies the chain rule by hand.
+    """
+    n = means.shape[0]
+    g_means = np.zeros((n, 3))
+    g_quats = np.zeros((n, 4))
+    g_scales = np.zeros((n, 3))
+    fx, fy, cx, cy = cam[12], cam[13], cam[14], cam[15]
+    lxp = (width - cx) / fx + 0.3 * (0.5 * width / fx)
+    lxn = cx / fx + 0.3 * (0.5 * width / fx)
+    lyp = (height - cy) / fy + 0.3 * (0.5 * height / fy)
+    lyn = cy / fy + 0.3 * (0.5 * height / fy)
+    for i in nb.prange(n):
+        if not visible[i]:
+            continue
+        m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
+        x = cam[0] * m0 + cam[1] * m1 + cam[2] * m2 + cam[9]
+        y = cam[3] * m0 + cam[4] * m1 + cam[5] * m2 + cam[10]
+        z = cam[6] * m0 + cam[7] * m1 + cam[8] * m2 + cam[11]
+        rz = 1.0 / z
+        xs = x * rz
+        ys = y * rz
+        in_x = 1.0 if (-lxn <= xs <= lxp) else 0.0
+        in_y = 1.0 if (-lyn <= ys <= lyp) else 0.0
+        xr = min(max(xs, -lxn), lxp)
+        yr = min(max(ys, -lyn), lyp)
+        j00 = fx * rz
+        j02 = -fx * xr * rz
+        j11 = fy * rz
+        j12 = -fy * yr * rz
+        t00 = j00 * cam[0] + j02 * cam[6]
+        t01 = j00 * cam[1] + j02 * cam[7]
+        t02 = j00 * cam[2] + j02 * cam[8]
+        t10 = j11 * cam[3] + j12 * cam[6]
+        t11 = j11 * cam[4] + j12 * cam[7]
+        t12 = j11 * cam[5] + j12 * cam[8]
+        qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        w, qx_, qy_, qz_ = qw / qn, qx / qn, qy / qn, qz / qn
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _quat_matrix(quats, i)
+        s0, s1, s2 = scales[i, 0], scales[i, 1], scales[i, 2]
+        # B = T Rq (2x3), A = B S
+        b00 = t00 * r00 + t01 * r10 + t02 * r20
+        b01 = t00 * r01 + t01 * r11 + t02 * r21
+        b02 = t00 * r02 + t01 * r12 + t02 * r22
+        b10 = t10 * r00 + t11 * r10 + t12 * r20
+        b11 = t10 * r01 + t11 * r11 + t12 * r21
+        b12 = t10 * r02 + t11 * r12 + t12 * r22
+        a00, a01, a02 = b00 * s0, b01 * s1, b02 * s2
+        a10, a11, a12 = b10 * s0, b11 * s1, b12 * s2
+        s00 = a00 * a00 + a01 * a01 + a02 * a02 + eps2d
+        s01 = a00 * a10 + a01 * a11 + a02 * a12
+        s11 = a10 * a10 + a11 * a11 + a12 * a12 + eps2d
+        det = s00 * s11 - s01 * s01
+        ca, cb, cc = s11 / det, -s01 / det, s00 / det
+        g_u, g_v = g2d[i, 0], g2d[i, 1]
+        g_ca, g_cb, g_cc = g2d[i, 2], g2d[i, 3], g2d[i, 4]
+        g_zd = g2d[i, 6]
+        # conic -> 2D covariance (s01 appears twice in the symmetric matrix)
+        g_s00 = -(g_ca * ca * ca + g_cb * ca * cb + g_cc * cb * cb)
+        g_s11 = -(g_ca * cb * cb + g_cb * cb * cc + g_cc * cc * cc)
+        g_s01 = -(2.0 * g_ca * ca * cb + g_cb * (ca * cc + cb * cb) + 2.0 * g_cc * cb * cc)
+        # covariance -> A rows
+        ga00 = 2.0 * g_s00 * a00 + g_s01 * a10
+        ga01 = 2.0 * g_s00 * a01 + g_s01 * a11
+        ga02 = 2.0 * g_s00 * a02 + g_s01 * a12
+        ga10 = 2.0 * g_s11 * a10 + g_s01 * a00
+        ga11 = 2.0 * g_s11 * a11 + g_s01 * a01
+        ga12 = 2.0 * g_s11 * a12 + g_s01 * a02
+        # A = B S: scales
+        g_scales[i, 0] = ga00 * b00 + ga10 * b10
+        g_scales[i, 1] = ga01 * b01 + ga11 * b11
+        g_scales[i, 2] = ga02 * b02 + ga12 * b12
+        gb00, gb01, gb02 = ga00 * s0, ga01 * s1, ga02 * s2
+        gb10, gb11, gb12 = ga10 * s0, ga11 * s1, ga12 * s2
+        # B = T Rq: gRq = Tᵀ gB, gT = gB Rqᵀ
+        g00 = t00 * gb00 + t10 * gb10
+        g01 = t00 * gb01 + t10 * gb11
+        g02 = t00 * gb02 + t10 * gb12
+        g10 = t01 * gb00 + t11 * gb10
+        g11 = t01 * gb01 + t11 * gb11
+        g12 = t01 * gb02 + t11 * gb12
+        g20 = t02 * gb00 + t12 * gb10
+        g21 = t02 * gb01 + t12 * gb11
+        g22 = t02 * gb02 + t12 * gb12
+        gt00 = gb00 * r00 + gb01 * r01 + gb02 * r02
+        gt01 = gb00 * r10 + gb01 * r11 + gb02 * r12
+        gt02 = gb00 * r20 + gb01 * r21 + gb02 * r22
+        gt10 = gb10 * r00 + gb11 * r01 + gb12 * r02
+        gt11 = gb10 * r10 + gb11 * r11 + gb12 * r12
+        gt12 = gb10 * r20 + gb11 * r21 + gb12 * r22
+        # rotation matrix -> normalised quaternion -> raw quaternion
+        gw = 2.0 * (-qz_ * g01 + qy_ * g02 + qz_ * g10 - qx_ * g12 - qy_ * g20 + qx_ * g21)
+        gx = 2.0 * (
+            qy_ * g01
+            + qz_ * g02
+            + qy_ * g10
+            - 2.0 * qx_ * g11
+            - w * g12
+            + qz_ * g20
+            + w * g21
+            - 2.0 * qx_ * g22
+        )
+        gy = 2.0 * (
+            -2.0 * qy_ * g00
+            + qx_ * g01
+            + w * g02
+            + qx_ * g10
+            + qz_ * g12
+            - w * g20
+            + qz_ * g21
+            - 2.0 * qy_ * g22
+        )
+        gz = 2.0 * (
+            -2.0 * qz_ * g00
+            - w * g01
+            + qx_ * g02
+            + w * g10
+            - 2.0 * qz_ * g11
+            + qy_ * g12
+            + qx_ * g20
+            + qy_ * g21
+        )
+        dot = w * gw + qx_ * gx + qy_ * gy + qz_ * gz
+        g_quats[i, 0] = (gw - w * dot) / qn
+        g_quats[i, 1] = (gx - qx_ * dot) / qn
+        g_quats[i, 2] = (gy - qy_ * dot) / qn
+        g_quats[i, 3] = (gz - qz_ * dot) / qn
+        # T = J R: gJ = gT Rᵀ (only the four non-zero entries of J matter)
+        gj00 = gt00 * cam[0] + gt01 * cam[1] + gt02 * cam[2]
+        gj02 = gt00 * cam[6] + gt01 * cam[7] + gt02 * cam[8]
+        gj11 = gt10 * cam[3] + gt11 * cam[4] + gt12 * cam[5]
+        gj12 = gt10 * cam[6] + gt11 * cam[7] + gt12 * cam[8]
+        g_xr = -gj02 * fx * rz
+        g_yr = -gj12 * fy * rz
+        g_rz = (
+            gj00 * fx
+            + gj11 * fy
+            - gj02 * fx * xr
+            - gj12 * fy * yr
+            + g_u * fx * x
+            + g_v * fy * y
+            + g_xr * x * in_x
+            + g_yr * y * in_y
+        )
+        g_x = g_u * fx * rz + g_xr * rz * in_x
+        g_y = g_v * fy * rz + g_yr * rz * in_y
+        g_z = g_zd - g_rz * rz * rz
+        # camera point -> world mean: g_m = Rᵀ g_p
+        g_means[i, 0] = cam[0] * g_x + cam[3] * g_y + cam[6] * g_z
+        g_means[i, 1] = cam[1] * g_x + cam[4] * g_y + cam[7] * g_z
+        g_means[i, 2] = cam[2] * g_x + cam[5] * g_y + cam[8] * g_z
+    return g_means, g_quats, g_scales
+
+
+@nb.njit(cache=True)
+def depth_order(params, visible):  # pragma: no cover - compiled
+    """Visible Gaussian ids sorted by depth, ties by id: a stable LSD radix sort on the
+    bit patterns of the (positive, >= near plane) float64 depths."""
+    cur = np.nonzero(visible)[0].astype(np.int64)
+    n = cur.shape[0]
+    keys = np.ascontiguousarray(params[:, 7]).view(np.uint64)[cur]
+    tmp = np.empty_like(cur)
+    ktmp = np.empty_like(keys)
+    counts = np.zeros(257, np.int64)
+    for shift in range(0, 64, 8):
+        counts[:] = 0
+        sh = np.uint64(shift)
+        for i in range(n):
+            counts[((keys[i] >> sh) & np.uint64(255)) + 1] += 1
+        if counts.max() == n:
+            continue  # every key has the same digit here
+        for d in range(256):
+            counts[d + 1] += counts[d]
+        for i in range(n):
+            d = (keys[i] >> sh) & np.uint64(255)
+            j = counts[d]
+            tmp[j] = cur[i]
+            ktmp[j] = keys[i]
+            counts[d] = j + 1
+        cur, tmp = tmp, cur
+        keys, ktmp = ktmp, keys
+    return cur
+
+
+@nb.njit(cache=True)
+def bin_tiles(boxes, tiles_x, tiles_y):  # pragma: no cover - compiled
+    """Per-tile lists of rows of ``boxes`` (already in depth order), front to back."""
+    n_tiles = tiles_x * tiles_y
+    counts = np.zeros(n_tiles + 1, np.int64)
+    for g in range(boxes.shape[0]):
+        for ty in range(boxes[g, 2] // TILE, (boxes[g, 3] - 1) // TILE + 1):
+            for tx in range(boxes[g, 0] // TILE, (boxes[g, 1] - 1) // TILE + 1):
+                counts[ty * tiles_x + tx + 1] += 1
+    offsets = np.cumsum(counts)
+    cursor = offsets[:-1].copy()
+    entries = np.empty(offsets[-1], np.int32)
+    for g in range(boxes.shape[0]):
+        for ty in range(boxes[g, 2] // TILE, (boxes[g, 3] - 1) // TILE + 1):
+            for tx in range(boxes[g, 0] // TILE, (boxes[g, 1] - 1) // TILE + 1):
+                t = ty * tiles_x + tx
+                entries[cursor[t]] = g
+                cursor[t] += 1
+    return offsets, entries
+
+
+@nb.njit(cache=True, parallel=True)
+def rasterize_fwd(
+    params, colors, boxes, offsets, entries, background, width, height, tiles_x, alpha_max, t_min
+):  # pragma: no cover - compiled
+    """Returns rgb [H, W, C] (background composited), depth [H, W], final transmittance
+    [H, W], per pixel how many entries of its tile list were processed, and per tile the
+    largest of those counts (the entries the backward has to visit)."""
+    C = colors.shape[1]
+    out_rgb = np.empty((height, width, C))
+    out_depth = np.empty((height, width))
+    out_t = np.empty((height, width))
+    out_last = np.empty((height, width), np.int32)
+    n_tiles = offsets.shape[0] - 1
+    used = np.zeros(n_tiles, np.int64)
+    for t in nb.prange(n_tiles):
+        ty = t // tiles_x
+        tx = t - ty * tiles_x
+        x0 = tx * TILE
+        y0 = ty * TILE
+        x1 = min(x0 + TILE, width)
+        y1 = min(y0 + TILE, height)
+        trans = np.ones(TILE_PIX)
+        acc = np.zeros((TILE_PIX, C))
+        accd = np.zeros(TILE_PIX)
+        done = np.zeros(TILE_PIX, np.bool_)
+        row_left = np.full(TILE, x1 - x0, np.int32)
+        e0 = offsets[t]
+        e1 = offsets[t + 1]
+        last = np.full(TILE_PIX, e1 - e0, np.int32)
+        n_left = (x1 - x0) * (y1 - y0)
+        for e in range(e0, e1):
+            g = entries[e]
+            mx = params[g, 0]
+            my = params[g, 1]
+            ca = params[g, 2]
+            cb = params[g, 3]
+            cc = params[g, 4]
+            opa = params[g, 5]
+            pmin = params[g, 6]
+            z = params[g, 7]
+            bx0 = max(boxes[g, 0], x0)
+            bx1 = min(boxes[g, 1], x1)
+            for py in range(max(boxes[g, 2], y0), min(boxes[g, 3], y1)):
+                r = py - y0
+                if row_left[r] == 0:
+                    continue
+                dy = py + 0.5 - my
+                base = r * TILE - x0
+                for px in range(bx0, bx1):
+                    li = base + px
+                    if done[li]:
+                        continue
+                    dx = px + 0.5 - mx
+                    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+                    if power < pmin:
+                        continue
+                    alpha = min(alpha_max, opa * math.exp(power))
+                    tr = trans[li]
+                    t_next = tr * (1.0 - alpha)
+                    if t_next < t_min:
+                        done[li] = True
+                        last[li] = e - e0
+                        n_left -= 1
+                        row_left[r] -= 1
+                        continue
+                    w = alpha * tr
+                    for k in range(C):
+                        acc[li, k] += w * colors[g, k]
+                    accd[li] += w * z
+                    trans[li] = t_next
+            if n_left == 0:
+                break
+        for py in range(y0, y1):
+            for px in range(x0, x1):
+                li = (py - y0) * TILE + (px - x0)
+                tr = trans[li]
+                for k in range(C):
+                    out_rgb[py, px, k] = acc[li, k] + tr * background[k]
+                out_depth[py, px] = accd[li]
+                out_t[py, px] = tr
+                out_last[py, px] = last[li]
+                used[t] = max(used[t], last[li])
+    return out_rgb, out_depth, out_t, out_last, used
+
+
+@nb.njit(cache=True, parallel=True)
+def rasterize_bwd(
+    params,
+    colors,
+    boxes,
+    offsets,
+    entries,
+    background,
+    width,
+    height,
+    tiles_x,
+    alpha_max,
+    out_t,
+    out_last,
+    row_start,
+    g_rgb,
+    g_depth,
+    g_alpha,
+):  # pragma: no cover - compiled
+    """Gradient rows (mx, my, a, b, c, opacity, depth, colours...) for the entries the
+    forward processed: entry ``offsets[t] + i`` of tile t (i < used[t]) has row
+    ``row_start[t] + i`` of the returned [row_start[-1], 7 + C] array.
+
+    With U the colour composited behind Gaussian i (U <- U + alpha_i (c_i - U), starting
+    from the background): dC/dalpha_i = T_i (c_i - U), likewise for depth (from 0), and
+    d(1 - T_final)/dalpha_i = T_final / (1 - alpha_i). Only the projection of (U, U_z) on
+    the pixel's output gradient is needed, so each pixel carries one scalar for it.
+    """
+    C = colors.shape[1]
+    n_tiles = offsets.shape[0] - 1
+    grads = np.empty((row_start[n_tiles], N_GEOM + C))
+    for t in nb.prange(n_tiles):
+        e0 = offsets[t]
+        r0 = row_start[t] - e0
+        ty = t // tiles_x
+        tx = t - ty * tiles_x
+        x0 = tx * TILE
+        y0 = ty * TILE
+        x1 = min(x0 + TILE, width)
+        y1 = min(y0 + TILE, height)
+        trans = np.ones(TILE_PIX)
+        t_final = np.zeros(TILE_PIX)
+        last = np.zeros(TILE_PIX, np.int32)
+        row_last = np.zeros(TILE, np.int32)
+        behind = np.zeros(TILE_PIX)  # (U, U_z) . (dL/dC, dL/dD)
+        gr = np.zeros((TILE_PIX, C))
+        gz_pix = np.zeros(TILE_PIX)
+        ga_pix = np.zeros(TILE_PIX)
+        gcol = np.zeros(C)
+        max_last = 0
+        for py in range(y0, y1):
+            r = py - y0
+            for px in range(x0, x1):
+                li = r * TILE + (px - x0)
+                tf = out_t[py, px]
+                trans[li] = tf
+                t_final[li] = tf
+                la = out_last[py, px]
+                last[li] = la
+                row_last[r] = max(row_last[r], la)
+                b = 0.0
+                for k in range(C):
+                    gk = g_rgb[py, px, k]
+                    gr[li, k] = gk
+                    b += background[k] * gk
+                behind[li] = b
+                gz_pix[li] = g_depth[py, px]
+                ga_pix[li] = g_alpha[py, px]
+            max_last = max(max_last, row_last[r])
+        for e in range(e0 + max_last - 1, e0 - 1, -1):
+            idx = e - e0
+            g = entries[e]
+            mx = params[g, 0]
+            my = params[g, 1]
+            ca = params[g, 2]
+            cb = params[g, 3]
+            cc = params[g, 4]
+            opa = params[g, 5]
+            pmin = params[g, 6]
+            z = params[g, 7]
+            bx0 = max(boxes[g, 0], x0)
+            bx1 = min(boxes[g, 1], x1)
+            d_mx = 0.0
+            d_my = 0.0
+            d_a = 0.0
+            d_b = 0.0
+            d_c = 0.0
+            d_o = 0.0
+            d_z = 0.0
+            for k in range(C):
+                gcol[k] = 0.0
+            for py in range(max(boxes[g, 2], y0), min(boxes[g, 3], y1)):
+                r = py - y0
+                if idx >= row_last[r]:
+                    continue
+                dy = py + 0.5 - my
+                base = r * TILE - x0
+                for px in range(bx0, bx1):
+                    li = base + px
+                    if idx >= last[li]:
+                        continue
+                    dx = px + 0.5 - mx
+                    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+                    if power < pmin:
+                        continue
+                    ex = math.exp(power)
+                    raw = opa * ex
+                    alpha = min(alpha_max, raw)
+                    inv_om = 1.0 / (1.0 - alpha)
+                    t_i = trans[li] * inv_om
+                    trans[li] = t_i
+                    w = alpha * t_i
+                    gd = gz_pix[li]
+                    cg = z * gd
+                    for k in range(C):
+                        gk = gr[li, k]
+                        gcol[k] += w * gk
+                        cg += colors[g, k] * gk
+                    d_z += w * gd
+                    bh = behind[li]
+                    behind[li] = bh + alpha * (cg - bh)
+                    if raw <= alpha_max:
+                        d_alpha = (cg - bh) * t_i + ga_pix[li] * t_final[li] * inv_om
+                        d_o += ex * d_alpha
+                        d_p = alpha * d_alpha
+                        d_mx += d_p * (ca * dx + cb * dy)
+                        d_my += d_p * (cb * dx + cc * dy)
+                        d_a -= 0.5 * d_p * dx * dx
+                        d_b -= d_p * dx * dy
+                        d_c -= 0.5 * d_p * dy * dy
+            row = r0 + e
+            grads[row, 0] = d_mx
+            grads[row, 1] = d_my
+            grads[row, 2] = d_a
+            grads[row, 3] = d_b
+            grads[row, 4] = d_c
+            grads[row, 5] = d_o
+            grads[row, 6] = d_z
+            for k in range(C):
+                grads[row, N_GEOM + k] = gcol[k]
+    return grads
+
+
+@nb.njit(cache=True)
+def reduce_entry_grads(grads, row_start, offsets, entries, n_gaussians):  # pragma: no cover
+    """Sum the per-entry gradient rows into per-Gaussian rows (in a fixed order)."""
+    out = np.zeros((n_gaussians, grads.shape[1]))
+    for t in range(offsets.shape[0] - 1):
+        e0 = offsets[t]
+        for i in range(row_start[t + 1] - row_start[t]):
+            g = entries[e0 + i]
+            row = row_start[t] + i
+            for j in range(grads.shape[1]):
+                out[g, j] += grads[row, j]
+    return out

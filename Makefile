@@ -37,8 +37,17 @@ pytest: setup
 
 test: lint imports typecheck pytest
 
+# The main job: a synthetic clip through the whole pipeline (preview preset, CPU), then the
+# result files copied to out/. Re-running skips the finished stages.
+DEMO_JOB := out/job
+DEMO_FILES := result.usdc result_thumbnail.png result.usdz result.glb preview.mp4 poster.png
+
 demo: setup
 	$(BIN)/dm4d synth twist --out out/twist --frames 16 --res 256
+	$(BIN)/dm4d run out/twist/ref.mp4 --out $(DEMO_JOB) --preset preview
+	cd $(DEMO_JOB)/export && cp -f $(DEMO_FILES) $(CURDIR)/out/
+	$(BIN)/dm4d inspect out/result.usdc --no-validate
+	@echo "demo: out/result.usdc, out/result.glb, out/preview.mp4 (job folder $(DEMO_JOB))"
 
 bench: setup
 	$(BIN)/python bench/render.py

@@ -18,6 +18,7 @@ from pipeline.export.binding import (
     frame_gaussians,
     gaussians_at,
     local_quats,
+    surface_binding,
     world_quats,
 )
 from pipeline.export.errors import ExportError, Problem
@@ -36,10 +37,12 @@ from pipeline.export.result import (
 )
 from pipeline.export.usd import (
     WrittenUsd,
+    describe_usd,
     open_usd,
     quats_from_vt,
     quats_to_vt,
     read_usd,
+    usd_frame_count,
     validate_usd,
     write_usd,
     write_usdz,
@@ -67,6 +70,7 @@ __all__ = [
     "WrittenGlb",
     "WrittenUsd",
     "binding_positions",
+    "describe_usd",
     "face_frames_wxyz",
     "face_sort_order",
     "frame_gaussians",
@@ -84,8 +88,10 @@ __all__ = [
     "sh0_to_rgb",
     "side_by_side",
     "srgb_to_linear",
+    "surface_binding",
     "to_uint8",
     "turntable_frames",
+    "usd_frame_count",
     "validate_usd",
     "world_quats",
     "write_glb",

@@ -83,17 +83,17 @@ def synthetic_stream(
     bary = np.tile(BINDING_BARYCENTRICS[:per_face], (F, 1))
     theta = rng.uniform(-np.pi, np.pi, len(face_index))
     local_q = np.stack(
-        [np.cos(theta / 2), np.zeros_like(theta), np.zeros_like(theta), np.sin(theta / 2)], -1
-    )  # in-plane rotations about the face normal
+        [np.cos(theta / 2), np.sin(theta / 2), np.zeros_like(theta), np.zeros_like(theta)], -1
+    )  # in-plane rotations about the face normal (local x, pipeline.export.binding)
     edge = np.linalg.norm(rest[faces[:, 1]] - rest[faces[:, 0]], axis=1)[face_index]
     local_s = np.stack(
         [
+            np.full_like(edge, 1e-3),
             0.3 * edge * rng.uniform(0.7, 1.3, len(edge)),
             0.2 * edge * rng.uniform(0.7, 1.3, len(edge)),
-            np.full_like(edge, 1e-3),
         ],
         -1,
-    )
+    )  # (thickness along the normal, in-plane s1, in-plane s2)
     vert_colors = np.clip(0.5 + 0.9 * rest, 0.0, 1.0)
     gs_rgb = binding_positions(vert_colors, faces, face_index, bary)
     static = ResultStatic(
@@ -123,7 +123,7 @@ def synthetic_stream(
                 verts=v,
                 gs_positions=binding_positions(v, faces, face_index, bary),
                 gs_quats_wxyz=world_quats(v, faces, face_index, local_q),
-                gs_scales=static.gs_local_scales * np.array([stretch, 1.0, 1.0]),
+                gs_scales=static.gs_local_scales * np.array([1.0, stretch, 1.0]),
             )
 
     return FrameStream(static, frames(), n_frames)

@@ -136,8 +136,9 @@ class ResultStatic:
 
     Binding: Gaussian g sits on face ``gs_face_index[g]`` at barycentrics
     ``gs_barycentrics[g]``; ``gs_local_quat_wxyz`` is its rotation relative to the face frame
-    (see :func:`pipeline.export.binding.face_frames_wxyz`) and ``gs_local_scales`` its
-    (in-plane s1, in-plane s2, thickness) standard deviations at rest.
+    (see :func:`pipeline.export.binding.face_frames_wxyz`, the pipeline's face frame with
+    columns normal, e1, e2) and ``gs_local_scales`` its (thickness, in-plane s1, in-plane s2)
+    standard deviations at rest along those local axes.
     """
 
     faces: np.ndarray  # int [F, 3]
@@ -332,7 +333,7 @@ class AnimatedResult:
     gs_face_index: np.ndarray  # int [N], non-decreasing
     gs_barycentrics: np.ndarray  # float32 [N, 3]
     gs_local_quat_wxyz: np.ndarray  # float32 [N, 4] rotation relative to the face frame
-    gs_local_scales: np.ndarray  # float32 [N, 3] (in-plane s1, s2, thickness)
+    gs_local_scales: np.ndarray  # float32 [N, 3] (thickness, in-plane s1, s2)
     gs_positions: np.ndarray  # float32 [T, N, 3]
     gs_quats_wxyz: np.ndarray  # float32 [T, N, 4] world orientation, unit
     gs_scales: np.ndarray  # float32 [T, N, 3]

@@ -29,6 +29,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -249,8 +250,8 @@ class _Writer:
                 ATTR_LOCAL_SCALES,
                 Sdf.ValueTypeNames.Float3Array,
                 _vec3(static.gs_local_scales),
-                "standard deviations at rest along (face x, face y, normal): in-plane s1, "
-                "in-plane s2, thickness",
+                "standard deviations at rest along the local axes (normal, e1, e2): "
+                "thickness, in-plane s1, in-plane s2",
             ),
         ):
             attr = prim.CreateAttribute(name, type_name, True, Sdf.VariabilityUniform)
@@ -818,34 +819,135 @@ def _read_static(stage: Any, path: Path) -> tuple[ResultStatic, int]:
     return static, len(mesh.GetPointsAttr().GetTimeSamples())
 
 
-def _read_frames(stage: Any, path: Path, n: int):
+def _read_frames(stage: Any, path: Path, times: list[int]):
     from pxr import UsdGeom, UsdVol
 
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(MESH_PATH))
     gs = UsdVol.ParticleField3DGaussianSplat(stage.GetPrimAtPath(GAUSSIANS_PATH))
-    for t in range(n):
+    for t in times:
         try:
+            # copies: numpy views of Vt arrays are read-only and borrow USD's memory
             yield ResultFrame(
-                verts=np.asarray(mesh.GetPointsAttr().Get(t)),
-                gs_positions=np.asarray(gs.GetPositionsAttr().Get(t)),
+                verts=np.array(mesh.GetPointsAttr().Get(t), dtype=np.float32),
+                gs_positions=np.array(gs.GetPositionsAttr().Get(t), dtype=np.float32),
                 gs_quats_wxyz=quats_from_vt(gs.GetOrientationsAttr().Get(t)),
-                gs_scales=np.asarray(gs.GetScalesAttr().Get(t)),
+                gs_scales=np.array(gs.GetScalesAttr().Get(t), dtype=np.float32),
             )
         except ExportError as exc:
             raise ExportError(f"{path}, time code {t}: {exc}") from exc
 
 
-def open_usd(path: str | Path) -> FrameStream:
-    """A result file as a :class:`FrameStream`: static part now, frames read lazily."""
+def open_usd(path: str | Path, frames: Sequence[int] | None = None) -> FrameStream:
+    """A result file as a :class:`FrameStream`: static part now, frames read lazily.
+
+    ``frames`` picks time codes to read (in that order; default all, 0 .. T-1); each must
+    lie in [0, T)."""
     path = Path(path)
     stage = _open_stage(path)
     static, n = _read_static(stage, path)
     if n < 1:
         raise ExportError(f"{path}: {MESH_PATH}.points has no time samples")
-    return FrameStream(static, _read_frames(stage, path, n), n)
+    if frames is None:
+        times = list(range(n))
+    else:
+        times = [int(t) for t in frames]
+        bad = [t for t in times if not 0 <= t < n]
+        if not times or bad:
+            raise ExportError(
+                f"frames must be time codes in [0, {n}) of {path}, got {list(frames)[:10]}"
+            )
+    return FrameStream(static, _read_frames(stage, path, times), len(times))
+
+
+def usd_frame_count(path: str | Path) -> int:
+    """Number of frames (time samples of the mesh points) of a result file."""
+    from pxr import UsdGeom
+
+    path = Path(path)
+    prim = _open_stage(path).GetPrimAtPath(MESH_PATH)
+    if not prim:
+        raise ExportError(f"{path} is not a dm4d result: {MESH_PATH} missing")
+    return len(UsdGeom.Mesh(prim).GetPointsAttr().GetTimeSamples())
 
 
 def read_usd(path: str | Path) -> AnimatedResult:
     """Read a whole result file back into memory."""
     stream = open_usd(path)
     return AnimatedResult.from_frames(stream.static, stream.checked())
+
+
+def describe_usd(path: str | Path) -> dict[str, Any]:
+    """A summary of a result file that reads no per-frame splat arrays: frame count, fps,
+    time range, vertex/face/Gaussian counts, bounds over all frames (from the time-sampled
+    extents), provenance and layout metadata. Raises :class:`ExportError` if the file is not
+    readable or not a dm4d result."""
+    from pxr import Tf, UsdGeom, UsdVol
+
+    path = Path(path)
+    stage = _open_stage(path)
+    mesh_prim, gs_prim = stage.GetPrimAtPath(MESH_PATH), stage.GetPrimAtPath(GAUSSIANS_PATH)
+    if not mesh_prim or not mesh_prim.IsA(UsdGeom.Mesh):
+        raise ExportError(f"{path} is not a dm4d result: no Mesh at {MESH_PATH}")
+    if not gs_prim or not gs_prim.IsA(UsdVol.ParticleField3DGaussianSplat):
+        raise ExportError(f"{path} is not a dm4d result: no Gaussian splats at {GAUSSIANS_PATH}")
+    mesh = UsdGeom.Mesh(mesh_prim)
+    gs = UsdVol.ParticleField3DGaussianSplat(gs_prim)
+    try:
+        times = [float(t) for t in mesh.GetPointsAttr().GetTimeSamples()]
+        counts = _get_array(mesh.GetFaceVertexCountsAttr())
+        colors = _get_array(mesh.GetDisplayColorPrimvar().GetAttr())
+        fi = _get_array(gs_prim.GetAttribute(ATTR_FACE_INDEX))
+
+        def union(attr: Any) -> list[list[float]] | None:
+            got = [_get_array(attr, t) for t in attr.GetTimeSamples()] if attr else []
+            boxes = [b for b in got if b is not None and b.shape == (2, 3)]
+            if not boxes:
+                return None
+            lo = np.min([b[0] for b in boxes], axis=0)
+            hi = np.max([b[1] for b in boxes], axis=0)
+            return [[float(x) for x in lo], [float(x) for x in hi]]
+
+        mesh_bounds = union(mesh.GetExtentAttr())
+        splat_bounds = union(gs.GetExtentAttr())
+        deg = gs.GetRadianceSphericalHarmonicsDegreeAttr().Get()
+    except Tf.ErrorException as exc:
+        raise ExportError(f"reading {path} failed: {str(exc).strip()[:300]}") from exc
+    data = dict(stage.GetRootLayer().customLayerData.get(LAYER_DATA_KEY, {}) or {})
+    try:
+        prov = json.loads(data.get("provenanceJson", "{}"))
+    except (TypeError, ValueError):
+        prov = None
+    fps = float(stage.GetTimeCodesPerSecond())
+    T = len(times)
+    root = stage.GetDefaultPrim()
+    thumb = None
+    if root:
+        from pxr import UsdMedia
+
+        api = UsdMedia.AssetPreviewsAPI(root)
+        th = api.GetDefaultThumbnails() if api else None
+        if th is not None and th.defaultImage.path:
+            thumb = th.defaultImage.path
+    return {
+        "path": str(path),
+        "size_bytes": path.stat().st_size,
+        "frames": T,
+        "fps": fps,
+        "start_time_code": float(stage.GetStartTimeCode()),
+        "end_time_code": float(stage.GetEndTimeCode()),
+        "time_samples": [times[0], times[-1]] if times else None,
+        "duration_s": (T - 1) / fps if T and fps > 0 else 0.0,
+        "vertices": int(len(colors)) if colors is not None else None,
+        "faces": int(len(counts)) if counts is not None else None,
+        "gaussians": int(len(fi)) if fi is not None else None,
+        "sh_degree": None if deg is None else int(deg),
+        "bounds": mesh_bounds,
+        "splat_bounds": splat_bounds,
+        "up_axis": str(UsdGeom.GetStageUpAxis(stage)),
+        "meters_per_unit": float(UsdGeom.GetStageMetersPerUnit(stage)),
+        "format_version": data.get("formatVersion"),
+        "face_frame": data.get("faceFrame"),
+        "guide_points": bool(stage.GetPrimAtPath(GUIDE_PATH)),
+        "thumbnail": thumb,
+        "provenance": prov,
+    }

@@ -147,20 +147,58 @@ def test_from_frames_and_stream_counts(result):
         list(FrameStream(result.static, [wrong]).checked())
 
 
-def test_face_frames_are_right_handed_with_normal_z():
+def test_face_frames_are_the_geometry_binding_frame():
+    """One face frame in the pipeline: columns (n, e1, e2) of geometry.binding.face_frames."""
+    import torch
+
+    from pipeline.geometry.binding import face_frames
+
     v, f = torus(5, 7)
     q = face_frames_wxyz(v, f)
-    R = quat_to_matrix(__import__("torch").from_numpy(q)).numpy()
+    R = quat_to_matrix(torch.from_numpy(q)).numpy()
     np.testing.assert_allclose(
         R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-12
     )
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
     e1 = v[f[:, 1]] - v[f[:, 0]]
     n = np.cross(e1, v[f[:, 2]] - v[f[:, 0]])
+    np.testing.assert_allclose(R[:, :, 0], n / np.linalg.norm(n, axis=1, keepdims=True), atol=1e-12)
     np.testing.assert_allclose(
-        R[:, :, 0], e1 / np.linalg.norm(e1, axis=1, keepdims=True), atol=1e-12
+        R[:, :, 1], e1 / np.linalg.norm(e1, axis=1, keepdims=True), atol=1e-12
     )
-    np.testing.assert_allclose(R[:, :, 2], n / np.linalg.norm(n, axis=1, keepdims=True), atol=1e-12)
+    gn, ge1, ge2 = face_frames(torch.from_numpy(v), torch.from_numpy(f))
+    np.testing.assert_allclose(R, torch.stack([gn, ge1, ge2], -1).numpy(), atol=1e-12)
+    # batched over frames = one call per frame
+    vb = np.stack([v, 1.5 * v[:, [2, 0, 1]]])
+    np.testing.assert_allclose(face_frames_wxyz(vb, f)[1], face_frames_wxyz(vb[1], f), atol=0)
+
+
+def test_surface_binding_reproduces_the_refine_gaussians():
+    """local quats/scales of SurfaceGaussians composed with the face frame give exactly
+    geometry.binding.surface_gaussians_to_gaussians (the refine/dynamic renderer input)."""
+    import torch
+
+    from pipeline.export import surface_binding
+    from pipeline.geometry.binding import bind_surface_gaussians, surface_gaussians_to_gaussians
+    from pipeline.structures import SurfaceGaussians, TriMesh
+
+    v, f = torus(6, 9)
+    vt, ft = torch.from_numpy(v), torch.from_numpy(f)
+    sg = bind_surface_gaussians(TriMesh(vt, ft))
+    rng = np.random.default_rng(3)
+    sg = SurfaceGaussians(
+        sg.face_index, sg.barycentrics,
+        torch.from_numpy(rng.uniform(-3.1, 3.1, sg.n)), sg.log_scales + 0.1 * torch.randn(sg.n, 2),
+        sg.opacity_logit, sg.colors, thickness=2e-3,
+    )  # fmt: skip
+    g = surface_gaussians_to_gaussians(vt, ft, sg)
+    lq, ls = surface_binding(sg)
+    wq = world_quats(v, f, sg.face_index.numpy(), lq)
+    dots = np.abs((wq * g.quats_wxyz.numpy()).sum(-1))
+    assert dots.min() > 1 - 1e-6  # same rotation (up to the sign of q)
+    np.testing.assert_allclose(ls, g.scales.numpy(), rtol=1e-6)
+    back = local_quats(v, f, sg.face_index.numpy(), g.quats_wxyz.numpy())
+    np.testing.assert_allclose(np.abs((back * lq).sum(-1)), 1.0, atol=1e-6)
 
 
 def test_local_and_world_quats_are_inverse_and_rigid_invariant(result):

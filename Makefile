@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup test lint fmt typecheck imports pytest demo bench clean
+.PHONY: setup test lint fmt typecheck imports pytest demo demo-local bench clean
 
 $(BIN)/dm4d: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -42,12 +42,21 @@ test: lint imports typecheck pytest
 DEMO_JOB := out/job
 DEMO_FILES := result.usdc result_thumbnail.png result.usdz result.glb preview.mp4 poster.png
 
+# The main job on the embedded defaults: start a private Redis + API + worker, upload the
+# synthetic video over HTTP, stream progress, download the result into out/, stop.
 demo: setup
+	$(BIN)/dm4d synth twist --out out/twist --frames 16 --res 256
+	$(BIN)/dm4d serve --port 0 --data-dir out/service --demo out/twist/ref.mp4 --demo-out out
+	$(BIN)/dm4d inspect out/result.usdc --no-validate
+	@echo "demo: out/result.usdc, out/result.glb, out/preview.mp4 (service data in out/service)"
+
+# The same pipeline without the service: dm4d run in a job folder.
+demo-local: setup
 	$(BIN)/dm4d synth twist --out out/twist --frames 16 --res 256
 	$(BIN)/dm4d run out/twist/ref.mp4 --out $(DEMO_JOB) --preset preview
 	cd $(DEMO_JOB)/export && cp -f $(DEMO_FILES) $(CURDIR)/out/
 	$(BIN)/dm4d inspect out/result.usdc --no-validate
-	@echo "demo: out/result.usdc, out/result.glb, out/preview.mp4 (job folder $(DEMO_JOB))"
+	@echo "demo-local: out/result.usdc, out/result.glb, out/preview.mp4 (job folder $(DEMO_JOB))"
 
 bench: setup
 	$(BIN)/python bench/render.py

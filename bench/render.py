@@ -9,6 +9,7 @@ graph as training does, ``fwdbwd`` adds ``backward()`` of a weighted sum of rgb,
 depth. Scene: ``pipeline.render.testing.sphere_gaussians(n, seed=0, size=SIZE)`` (uniform in
 the radius-0.5 ball, std devs ``SIZE·0.6·(V/n)^(1/3)``, opacities U(0.05, 1)) seen from
 ``orbit_camera(30, 15)``; the object's silhouette is opaque (alpha ~0.9998 inside).
+Subprocesses get ``OMP_WAIT_POLICY=PASSIVE`` unless the caller set it.
 """
 
 from __future__ import annotations
@@ -100,6 +101,9 @@ def main() -> None:
         return
 
     env = dict(os.environ, NUMBA_NUM_THREADS=str(max(args.threads, 1)))
+    # OpenMP threads that spin-wait between parallel regions (torch's and numba's share
+    # libgomp) make several threads far slower than one on an oversubscribed machine.
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     rows, notes = [], []
     for n, res in SIZES:
         for backend in ("cpu", "reference"):
@@ -122,7 +126,8 @@ def main() -> None:
     by = {(r["backend"], r["n_gaussians"], r["resolution"]): r for r in rows}
     print(
         f"threads={args.threads} repeats={args.repeats} size={args.size} "
-        f"(wall-clock medians; the machine may be shared: see load_avg)"
+        f"OMP_WAIT_POLICY={env['OMP_WAIT_POLICY']} "
+        f"(wall-clock medians; the machine may be shared: see load)"
     )
     hdr = (
         f"{'backend':<10} {'N':>7} {'res':>5} {'fwd ms':>9} {'fwd+bwd ms':>11} "

@@ -1,12 +1,17 @@
 """CPU fast path: Numba projection + tile rasteriser inside one ``torch.autograd.Function``.
 
 Forward: project (float64), sort visible Gaussians by depth, bin them into 16x16 tiles,
-rasterise. Backward: hand-written rasteriser backward to the screen-space parameters, then
-the hand-written projection backward to means, quaternions and scales. The torch twin of
+rasterise, recording each composited (pixel, Gaussian) with its exp(power) when a gradient
+is needed. Backward: the hand-written rasteriser backward replays that record back to front
+(to the screen-space parameters), then the hand-written projection backward gives means,
+quaternions and scales. The record lives in pooled buffers (``_StreamPool``). The torch twin of
 each step lives in ``projection.py`` / ``reference.py``; tests compare values and gradients.
 """
 
 from __future__ import annotations
+
+import sys
+import threading
 
 import numpy as np
 import torch
@@ -43,6 +48,53 @@ def _cam_vector(cam: CameraArrays) -> np.ndarray:
     return v
 
 
+class _StreamPool:
+    """Reusable buffers for the forward's contribution stream (see ``rasterize_fwd``) and
+    the backward's per-entry gradient rows.
+
+    The stream is laid out by an upper bound (~2.5x the contributions) and rewritten every
+    render; fresh buffers would cost a page fault and zeroing per touched page every time
+    (~40-80 ms at 100k Gaussians / 512²). A buffer set is handed out again only when
+    nothing but the pool refers to it (the autograd graph that saved it is gone), and at
+    most ``keep`` sets are kept (the graph of the previous step is often still alive).
+    """
+
+    def __init__(self, keep: int = 2) -> None:
+        self.keep = keep
+        self.sets: list[tuple[np.ndarray, ...]] = []
+        self.lock = threading.Lock()
+
+    def acquire(self, n_stream: int, n_rec: int, n_col: int) -> tuple[np.ndarray, ...]:
+        """(pixel index, exp(power), entry begin, entry end, gradient rows [n_rec * n_col])."""
+        with self.lock:
+            return self._acquire(n_stream, n_rec, n_col)
+
+    def _acquire(self, n_stream: int, n_rec: int, n_col: int) -> tuple[np.ndarray, ...]:
+        sizes = (n_stream, n_stream, n_rec, n_rec, n_rec * n_col)
+        free = [i for i, s in enumerate(self.sets) if sys.getrefcount(s[0]) <= _POOL_REFS]
+        for i in free:
+            s = self.sets[i]
+            if all(a.shape[0] >= n for a, n in zip(s, sizes)):
+                return tuple(a[:n] for a, n in zip(s, sizes))
+        # grow with headroom so that slowly changing scenes keep reusing the set
+        grown = [int(n * 1.25) + 4096 for n in sizes]
+        new = tuple(
+            np.empty(n, dt)
+            for n, dt in zip(grown, (np.uint8, np.float64, np.int64, np.int64, np.float64))
+        )
+        if free:
+            self.sets[free[0]] = new  # replace a free set that is too small
+        elif len(self.sets) < self.keep:
+            self.sets.append(new)
+        return tuple(a[:n] for a, n in zip(new, sizes))
+
+
+# references to a pooled array that nobody else holds: the pool's tuple + getrefcount's
+# argument (a slice handed out keeps its base alive, so it counts as a reference)
+_POOL_REFS = 2
+_STREAMS = _StreamPool()
+
+
 class _RenderCPU(torch.autograd.Function):
     @staticmethod
     def forward(  # type: ignore[override]
@@ -62,11 +114,19 @@ class _RenderCPU(torch.autograd.Function):
         params, boxes, visible = k.project_fwd(m, q, s, o, camv, W, H, NEAR_PLANE, EPS2D)
         order = k.depth_order(params, visible)
         # gather the visible Gaussians into depth order: tile lists then read forward
-        params_r, boxes_r, colors_r = params[order], boxes[order], c[order]
+        params_r, boxes_r, colors_r = k.gather_ranked(params, boxes, c, order)
         tiles_x = (W + TILE - 1) // TILE
         tiles_y = (H + TILE - 1) // TILE
         offsets, entries = k.bin_tiles(boxes_r, tiles_x, tiles_y)
-        rgb, depth, trans, last, used = k.rasterize_fwd(
+        # the backward replays the forward's contributions; record them only if needed
+        record = any(ctx.needs_input_grad[:5])
+        if record:
+            stream_start = k.stream_capacity(boxes_r, offsets, entries, tiles_x)
+            n_stream, n_rec = int(stream_start[-1]), entries.shape[0]
+        else:
+            stream_start, n_stream, n_rec = np.zeros(offsets.shape[0], np.int64), 0, 0
+        *stream, grad_rows = _STREAMS.acquire(n_stream, n_rec, k.N_GEOM + colors.shape[1])
+        rgb, depth, trans, _last, used = k.rasterize_fwd(
             params_r,
             colors_r,
             boxes_r,
@@ -78,11 +138,15 @@ class _RenderCPU(torch.autograd.Function):
             tiles_x,
             ALPHA_MAX,
             T_MIN,
+            record,
+            stream_start,
+            *stream,
         )
-        ctx.saved = (
-            (m, q, s, camv, visible, order),
-            (params_r, colors_r, boxes_r, offsets, entries, trans, last, used),
-        )
+        if record:
+            ctx.saved = (
+                (m, q, s, camv, visible, order),
+                (params_r, colors_r, offsets, entries, trans, used, stream, grad_rows),
+            )
         ctx.meta = (W, H, tiles_x, background, colors.dtype)
         dt = colors.dtype
         return (
@@ -95,14 +159,13 @@ class _RenderCPU(torch.autograd.Function):
     def backward(ctx, g_rgb: Tensor, g_alpha: Tensor, g_depth: Tensor):  # type: ignore[override]
         k = _k()
         (m, q, s, camv, visible, order), raster = ctx.saved
-        params_r, colors_r, boxes_r, offsets, entries, trans, last, used = raster
+        params_r, colors_r, offsets, entries, trans, used, stream, grad_rows = raster
         W, H, tiles_x, background, dt = ctx.meta
         row_start = np.zeros(used.shape[0] + 1, np.int64)
         np.cumsum(used, out=row_start[1:])
         per_entry = k.rasterize_bwd(
             params_r,
             colors_r,
-            boxes_r,
             offsets,
             entries,
             background,
@@ -111,14 +174,15 @@ class _RenderCPU(torch.autograd.Function):
             tiles_x,
             ALPHA_MAX,
             trans,
-            last,
             row_start,
+            *stream,
             _f64(g_rgb),
             _f64(g_depth[..., 0]),
             _f64(g_alpha[..., 0]),
+            grad_rows,
         )
-        g2d = np.zeros((m.shape[0], per_entry.shape[1]))
-        g2d[order] = k.reduce_entry_grads(per_entry, row_start, offsets, entries, order.shape[0])
+        g2d = k.reduce_entry_grads(per_entry, row_start, offsets, entries, order, m.shape[0])
+        del per_entry
         g_means, g_quats, g_scales = k.project_bwd(m, q, s, camv, W, H, EPS2D, visible, g2d)
         out = [
             torch.from_numpy(a).to(dt)

@@ -17,13 +17,14 @@ Data layout:
 - tile lists: ``offsets`` [tiles + 1], ``entries`` [E] ranks front to back.
 
 Rasterisation walks each tile Gaussian by Gaussian, visiting only the pixels of the
-Gaussian's box inside the tile. Pixels carry a transmittance and a "done" flag, rows a
-count of live pixels (rows without any are skipped), and a tile stops when all its pixels
-are done.
-The backward walks the same lists back to front, recovering T_i = T_{i+1} / (1 - alpha_i)
-from the final transmittance. Gradients go into one row per processed tile entry
-(no write races), summed per Gaussian by ``reduce_entry_grads``: results do not depend on
-the thread count.
+Gaussian's box inside the tile. Pixels carry a transmittance, rows a bit mask of their
+live pixels and a count of them (rows without any are skipped), and a tile stops when all
+its pixels are done. The forward records every composited (entry, pixel) with its
+exp(power) (a "contribution stream"); the backward replays that stream entry by entry,
+back to front, recovering T_i = T_{i+1} / (1 - alpha_i) from the final transmittance,
+without evaluating boxes, thresholds or exp again. Gradients go into one row per processed
+tile entry (no write races), summed per Gaussian by ``reduce_entry_grads``: results do not
+depend on the thread count.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import numpy as np
 
 TILE = 16
 TILE_PIX = TILE * TILE
+TILE_SHIFT = 4  # log2(TILE): a tile pixel index is row << TILE_SHIFT | column
 N_GEOM = 7  # per-entry gradient columns before the colours: mx, my, a, b, c, opacity, depth
 
 
@@ -347,13 +349,77 @@ def bin_tiles(boxes, tiles_x, tiles_y):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, parallel=True)
+def gather_ranked(params, boxes, colors, order):  # pragma: no cover - compiled
+    """Rows of ``params``, ``boxes`` and ``colors`` in depth order (rank r = ``order[r]``)."""
+    n = order.shape[0]
+    C = colors.shape[1]
+    p_r = np.empty((n, params.shape[1]))
+    b_r = np.empty((n, 4), np.int32)
+    c_r = np.empty((n, C))
+    for r in nb.prange(n):
+        g = order[r]
+        for j in range(params.shape[1]):
+            p_r[r, j] = params[g, j]
+        for j in range(4):
+            b_r[r, j] = boxes[g, j]
+        for j in range(C):
+            c_r[r, j] = colors[g, j]
+    return p_r, b_r, c_r
+
+
+@nb.njit(cache=True, parallel=True)
+def stream_capacity(boxes, offsets, entries, tiles_x):  # pragma: no cover - compiled
+    """Per tile, where its contribution stream starts: an upper bound of the (pixel, entry)
+    contributions of every tile (the area of each entry's box inside the tile), as
+    cumulative offsets [tiles + 1]."""
+    n_tiles = offsets.shape[0] - 1
+    cap = np.zeros(n_tiles + 1, np.int64)
+    for t in nb.prange(n_tiles):
+        ty = t // tiles_x
+        tx = t - ty * tiles_x
+        x0 = tx * TILE
+        y0 = ty * TILE
+        s = 0
+        for e in range(offsets[t], offsets[t + 1]):
+            g = entries[e]
+            w = min(boxes[g, 1], x0 + TILE) - max(boxes[g, 0], x0)
+            h = min(boxes[g, 3], y0 + TILE) - max(boxes[g, 2], y0)
+            s += w * h
+        cap[t + 1] = s
+    return np.cumsum(cap)
+
+
+@nb.njit(cache=True, parallel=True)
 def rasterize_fwd(
-    params, colors, boxes, offsets, entries, background, width, height, tiles_x, alpha_max, t_min
+    params,
+    colors,
+    boxes,
+    offsets,
+    entries,
+    background,
+    width,
+    height,
+    tiles_x,
+    alpha_max,
+    t_min,
+    record,
+    stream_start,
+    s_pix,
+    s_ex,
+    e_begin,
+    e_end,
 ):  # pragma: no cover - compiled
     """Returns rgb [H, W, C] (background composited), depth [H, W], final transmittance
-    [H, W], per pixel how many entries of its tile list were processed, and per tile the
-    largest of those counts (the entries the backward has to visit)."""
+    [H, W], per pixel how many entries of its tile list were processed, per tile the
+    largest of those counts (the entries the backward has to visit). If ``record``, it
+    also fills the contribution stream for the backward: for every composited (entry,
+    pixel) in visiting order the pixel's index in its tile (``s_pix``, uint8) and
+    ``exp(power)`` (``s_ex``, float64), tile t's run starting at ``stream_start[t]``,
+    entry e's contributions at ``[e_begin[e], e_end[e])``. The stream arrays are sized by
+    the bound of ``stream_capacity``; pages never written are never touched (allocate
+    them with ``np.empty``), so they cost memory per contribution, not per bound."""
     C = colors.shape[1]
+    rgb3 = C == 3
     out_rgb = np.empty((height, width, C))
     out_depth = np.empty((height, width))
     out_t = np.empty((height, width))
@@ -370,13 +436,17 @@ def rasterize_fwd(
         trans = np.ones(TILE_PIX)
         acc = np.zeros((TILE_PIX, C))
         accd = np.zeros(TILE_PIX)
-        done = np.zeros(TILE_PIX, np.bool_)
         row_left = np.full(TILE, x1 - x0, np.int32)
+        # live pixels of each row as bits (column c = bit c): a register test per pixel
+        row_live = np.full(TILE, (1 << (x1 - x0)) - 1, np.int64)
         e0 = offsets[t]
         e1 = offsets[t + 1]
         last = np.full(TILE_PIX, e1 - e0, np.int32)
         n_left = (x1 - x0) * (y1 - y0)
+        cur = stream_start[t] if record else 0
         for e in range(e0, e1):
+            if record:
+                e_begin[e] = cur
             g = entries[e]
             mx = params[g, 0]
             my = params[g, 1]
@@ -386,6 +456,12 @@ def rasterize_fwd(
             opa = params[g, 5]
             pmin = params[g, 6]
             z = params[g, 7]
+            if rgb3:
+                c0 = colors[g, 0]
+                c1 = colors[g, 1]
+                c2 = colors[g, 2]
+            else:
+                c0 = c1 = c2 = 0.0
             bx0 = max(boxes[g, 0], x0)
             bx1 = min(boxes[g, 1], x1)
             for py in range(max(boxes[g, 2], y0), min(boxes[g, 3], y1)):
@@ -394,28 +470,42 @@ def rasterize_fwd(
                     continue
                 dy = py + 0.5 - my
                 base = r * TILE - x0
+                live = row_live[r]
                 for px in range(bx0, bx1):
                     li = base + px
-                    if done[li]:
+                    if not (live >> (px - x0)) & 1:
                         continue
                     dx = px + 0.5 - mx
                     power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
                     if power < pmin:
                         continue
-                    alpha = min(alpha_max, opa * math.exp(power))
+                    ex = math.exp(power)
+                    alpha = min(alpha_max, opa * ex)
                     tr = trans[li]
                     t_next = tr * (1.0 - alpha)
                     if t_next < t_min:
-                        done[li] = True
+                        live &= ~(np.int64(1) << (px - x0))
+                        row_live[r] = live
                         last[li] = e - e0
                         n_left -= 1
                         row_left[r] -= 1
                         continue
                     w = alpha * tr
-                    for k in range(C):
-                        acc[li, k] += w * colors[g, k]
+                    if rgb3:  # the common case, unrolled (~10% of the forward)
+                        acc[li, 0] += w * c0
+                        acc[li, 1] += w * c1
+                        acc[li, 2] += w * c2
+                    else:
+                        for k in range(C):
+                            acc[li, k] += w * colors[g, k]
                     accd[li] += w * z
                     trans[li] = t_next
+                    if record:
+                        s_pix[cur] = li
+                        s_ex[cur] = ex
+                        cur += 1
+            if record:
+                e_end[e] = cur
             if n_left == 0:
                 break
         for py in range(y0, y1):
@@ -435,7 +525,6 @@ def rasterize_fwd(
 def rasterize_bwd(
     params,
     colors,
-    boxes,
     offsets,
     entries,
     background,
@@ -444,25 +533,37 @@ def rasterize_bwd(
     tiles_x,
     alpha_max,
     out_t,
-    out_last,
     row_start,
+    s_pix,
+    s_ex,
+    e_begin,
+    e_end,
     g_rgb,
     g_depth,
     g_alpha,
+    grad_rows,
 ):  # pragma: no cover - compiled
     """Gradient rows (mx, my, a, b, c, opacity, depth, colours...) for the entries the
     forward processed: entry ``offsets[t] + i`` of tile t (i < used[t]) has row
-    ``row_start[t] + i`` of the returned [row_start[-1], 7 + C] array.
+    ``row_start[t] + i`` of the returned [row_start[-1], 7 + C] array, a view of the
+    flat buffer ``grad_rows`` (at least that long).
 
-    With U the colour composited behind Gaussian i (U <- U + alpha_i (c_i - U), starting
-    from the background): dC/dalpha_i = T_i (c_i - U), likewise for depth (from 0), and
-    d(1 - T_final)/dalpha_i = T_final / (1 - alpha_i). Only the projection of (U, U_z) on
-    the pixel's output gradient is needed, so each pixel carries one scalar for it.
+    Replays the forward's contribution stream entry by entry, back to front (within an
+    entry in the forward's pixel order), so neither the boxes, the 1/255 test nor exp are
+    evaluated again. With U the colour composited behind Gaussian i (U <- U + alpha_i
+    (c_i - U), starting from the background): dC/dalpha_i = T_i (c_i - U), likewise for
+    depth (from 0), and d(1 - T_final)/dalpha_i = T_final / (1 - alpha_i). Only the
+    projection of (U, U_z) on the pixel's output gradient is needed, so each pixel carries
+    one scalar for it.
     """
     C = colors.shape[1]
+    rgb3 = C == 3
     n_tiles = offsets.shape[0] - 1
-    grads = np.empty((row_start[n_tiles], N_GEOM + C))
+    grads = grad_rows[: row_start[n_tiles] * (N_GEOM + C)].reshape((row_start[n_tiles], N_GEOM + C))
     for t in nb.prange(n_tiles):
+        n_used = row_start[t + 1] - row_start[t]
+        if n_used == 0:
+            continue
         e0 = offsets[t]
         r0 = row_start[t] - e0
         ty = t // tiles_x
@@ -473,14 +574,11 @@ def rasterize_bwd(
         y1 = min(y0 + TILE, height)
         trans = np.ones(TILE_PIX)
         t_final = np.zeros(TILE_PIX)
-        last = np.zeros(TILE_PIX, np.int32)
-        row_last = np.zeros(TILE, np.int32)
         behind = np.zeros(TILE_PIX)  # (U, U_z) . (dL/dC, dL/dD)
         gr = np.zeros((TILE_PIX, C))
         gz_pix = np.zeros(TILE_PIX)
         ga_pix = np.zeros(TILE_PIX)
         gcol = np.zeros(C)
-        max_last = 0
         for py in range(y0, y1):
             r = py - y0
             for px in range(x0, x1):
@@ -488,9 +586,6 @@ def rasterize_bwd(
                 tf = out_t[py, px]
                 trans[li] = tf
                 t_final[li] = tf
-                la = out_last[py, px]
-                last[li] = la
-                row_last[r] = max(row_last[r], la)
                 b = 0.0
                 for k in range(C):
                     gk = g_rgb[py, px, k]
@@ -499,9 +594,7 @@ def rasterize_bwd(
                 behind[li] = b
                 gz_pix[li] = g_depth[py, px]
                 ga_pix[li] = g_alpha[py, px]
-            max_last = max(max_last, row_last[r])
-        for e in range(e0 + max_last - 1, e0 - 1, -1):
-            idx = e - e0
+        for e in range(e0 + n_used - 1, e0 - 1, -1):
             g = entries[e]
             mx = params[g, 0]
             my = params[g, 1]
@@ -509,10 +602,7 @@ def rasterize_bwd(
             cb = params[g, 3]
             cc = params[g, 4]
             opa = params[g, 5]
-            pmin = params[g, 6]
             z = params[g, 7]
-            bx0 = max(boxes[g, 0], x0)
-            bx1 = min(boxes[g, 1], x1)
             d_mx = 0.0
             d_my = 0.0
             d_a = 0.0
@@ -522,45 +612,53 @@ def rasterize_bwd(
             d_z = 0.0
             for k in range(C):
                 gcol[k] = 0.0
-            for py in range(max(boxes[g, 2], y0), min(boxes[g, 3], y1)):
-                r = py - y0
-                if idx >= row_last[r]:
-                    continue
-                dy = py + 0.5 - my
-                base = r * TILE - x0
-                for px in range(bx0, bx1):
-                    li = base + px
-                    if idx >= last[li]:
-                        continue
-                    dx = px + 0.5 - mx
-                    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                    if power < pmin:
-                        continue
-                    ex = math.exp(power)
-                    raw = opa * ex
-                    alpha = min(alpha_max, raw)
-                    inv_om = 1.0 / (1.0 - alpha)
-                    t_i = trans[li] * inv_om
-                    trans[li] = t_i
-                    w = alpha * t_i
-                    gd = gz_pix[li]
-                    cg = z * gd
+            gc0 = gc1 = gc2 = 0.0
+            if rgb3:
+                c0 = colors[g, 0]
+                c1 = colors[g, 1]
+                c2 = colors[g, 2]
+            else:
+                c0 = c1 = c2 = 0.0
+            for s in range(e_begin[e], e_end[e]):
+                li = np.int64(s_pix[s])
+                ex = s_ex[s]
+                dx = (x0 + (li & (TILE - 1))) + 0.5 - mx
+                dy = (y0 + (li >> TILE_SHIFT)) + 0.5 - my
+                raw = opa * ex
+                alpha = min(alpha_max, raw)
+                inv_om = 1.0 / (1.0 - alpha)
+                t_i = trans[li] * inv_om
+                trans[li] = t_i
+                w = alpha * t_i
+                gd = gz_pix[li]
+                cg = z * gd
+                if rgb3:
+                    g0 = gr[li, 0]
+                    g1 = gr[li, 1]
+                    g2 = gr[li, 2]
+                    gc0 += w * g0
+                    gc1 += w * g1
+                    gc2 += w * g2
+                    cg += c0 * g0
+                    cg += c1 * g1
+                    cg += c2 * g2
+                else:
                     for k in range(C):
                         gk = gr[li, k]
                         gcol[k] += w * gk
                         cg += colors[g, k] * gk
-                    d_z += w * gd
-                    bh = behind[li]
-                    behind[li] = bh + alpha * (cg - bh)
-                    if raw <= alpha_max:
-                        d_alpha = (cg - bh) * t_i + ga_pix[li] * t_final[li] * inv_om
-                        d_o += ex * d_alpha
-                        d_p = alpha * d_alpha
-                        d_mx += d_p * (ca * dx + cb * dy)
-                        d_my += d_p * (cb * dx + cc * dy)
-                        d_a -= 0.5 * d_p * dx * dx
-                        d_b -= d_p * dx * dy
-                        d_c -= 0.5 * d_p * dy * dy
+                d_z += w * gd
+                bh = behind[li]
+                behind[li] = bh + alpha * (cg - bh)
+                if raw <= alpha_max:
+                    d_alpha = (cg - bh) * t_i + ga_pix[li] * t_final[li] * inv_om
+                    d_o += ex * d_alpha
+                    d_p = alpha * d_alpha
+                    d_mx += d_p * (ca * dx + cb * dy)
+                    d_my += d_p * (cb * dx + cc * dy)
+                    d_a -= 0.5 * d_p * dx * dx
+                    d_b -= d_p * dx * dy
+                    d_c -= 0.5 * d_p * dy * dy
             row = r0 + e
             grads[row, 0] = d_mx
             grads[row, 1] = d_my
@@ -569,20 +667,33 @@ def rasterize_bwd(
             grads[row, 4] = d_c
             grads[row, 5] = d_o
             grads[row, 6] = d_z
+            if rgb3:
+                gcol[0] = gc0
+                gcol[1] = gc1
+                gcol[2] = gc2
             for k in range(C):
                 grads[row, N_GEOM + k] = gcol[k]
     return grads
 
 
 @nb.njit(cache=True)
-def reduce_entry_grads(grads, row_start, offsets, entries, n_gaussians):  # pragma: no cover
-    """Sum the per-entry gradient rows into per-Gaussian rows (in a fixed order)."""
-    out = np.zeros((n_gaussians, grads.shape[1]))
+def reduce_entry_grads(grads, row_start, offsets, entries, order, n_gaussians):  # pragma: no cover
+    """Sum the per-entry gradient rows into per-Gaussian rows [n_gaussians, 7 + C] of the
+    original (unsorted) Gaussians, in a fixed order; rank r is Gaussian ``order[r]``.
+    Summed in rank space first (a tile's ranks increase, so reads and writes go forward),
+    then scattered once."""
+    n_col = grads.shape[1]
+    by_rank = np.zeros((order.shape[0], n_col))
     for t in range(offsets.shape[0] - 1):
         e0 = offsets[t]
         for i in range(row_start[t + 1] - row_start[t]):
-            g = entries[e0 + i]
+            r = entries[e0 + i]
             row = row_start[t] + i
-            for j in range(grads.shape[1]):
-                out[g, j] += grads[row, j]
+            for j in range(n_col):
+                by_rank[r, j] += grads[row, j]
+    out = np.zeros((n_gaussians, n_col))
+    for r in range(order.shape[0]):
+        g = order[r]
+        for j in range(n_col):
+            out[g, j] = by_rank[r, j]
     return out

@@ -46,7 +46,8 @@ DEMO_FILES := result.usdc result_thumbnail.png result.usdz result.glb preview.mp
 # synthetic video over HTTP, stream progress, download the result into out/, stop.
 demo: setup
 	$(BIN)/dm4d synth twist --out out/twist --frames 16 --res 256
-	$(BIN)/dm4d serve --port 0 --data-dir out/service --demo out/twist/ref.mp4 --demo-out out
+	$(BIN)/dm4d serve --port 0 --data-dir out/service --demo out/twist/ref.mp4 --demo-out out/download
+	cp -f out/download/export/* out/
 	$(BIN)/dm4d inspect out/result.usdc --no-validate
 	@echo "demo: out/result.usdc, out/result.glb, out/preview.mp4 (service data in out/service)"
 

@@ -135,16 +135,16 @@ class DynamicConfig(_Section):
         "hybrid", description="vertex skinning: the paper's adaptive hybrid, or LBS / DQS only"
     )
     # optimisation
-    steps: int = Field(300, ge=0, le=100_000, description="Adam steps (paper 2000)")
+    steps: int = Field(600, ge=0, le=100_000, description="Adam steps (paper 2000)")
     frames_per_step: int = Field(
-        3, ge=1, le=64, description="frames sampled per step, without replacement (paper 8)"
+        4, ge=1, le=64, description="frames sampled per step, without replacement (paper 8)"
     )
     lr: float = Field(
         1e-3,
         gt=0,
         le=1,
-        description="Adam learning rate of Ψ (paper 3.2e-4 over 2000 steps; the preview runs "
-        "~7x fewer steps and uses a ~3x larger rate)",
+        description="Adam learning rate of Ψ (paper 3.2e-4 for 2000 steps of 8 frames; the "
+        "preview sees ~7x fewer frame-steps, so it starts ~3x higher and decays)",
     )
     lr_final_factor: float = Field(
         0.1, gt=0, le=1, description="the rate decays exponentially to this fraction"
@@ -180,6 +180,13 @@ class DynamicConfig(_Section):
     w_arap: float = Field(5.0, ge=0, description="ARAP weight (paper: 1-10 by motion amplitude)")
     arap_cotangent: Literal["clamped", "intrinsic_delaunay"] = Field(
         "clamped", description="rest-pose cotangent weights of the ARAP term"
+    )
+    w_depth: float = Field(
+        0.0,
+        ge=0,
+        description="weight of a penalty on vertex motion along the reference view axis "
+        "(mean squared, in object radii; not in the paper): a prior for the direction a "
+        "single view cannot see when SDS guidance is off (0 = off)",
     )
     normal_consistency: bool = Field(True, description="use normal consistency (ablation)")
     w_normal: float = Field(10.0, ge=0, description="normal-consistency weight (paper 10)")

@@ -290,6 +290,9 @@ class _Objective:
         self.target_rgb = torch.from_numpy(rgb).to(device)
         self.target_mask = torch.from_numpy(masks).to(device)
         self.times = torch.from_numpy(np.asarray(pre.frames.times, np.float32)).to(device)
+        fwd = -self.camera.position / np.linalg.norm(self.camera.position)
+        self.view_axis = torch.as_tensor(fwd, dtype=torch.float32, device=device)
+        self.radius = float(pre.record.object_radius)
 
     def __call__(self, net: DeformationNetwork, idx: np.ndarray):
         cfg, rest = self.cfg, self.rest
@@ -317,6 +320,10 @@ class _Objective:
             )
             terms["normal"] = nc / n * rest.nc_scale
             total = total + cfg.w_normal * terms["normal"]
+        if cfg.w_depth > 0:
+            dz = (sk.verts - rest.verts) @ self.view_axis  # [F, V]
+            terms["depth"] = (dz * dz).mean() / self.radius**2
+            total = total + cfg.w_depth * terms["depth"]
         if cfg.skinning == "hybrid":
             terms["eta"] = sk.eta.detach().mean()  # reported, not a loss
         return total, terms, first_rgb
@@ -384,7 +391,7 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
 
     total = cfg.steps
     terms: dict[str, Tensor] = {}
-    t_loop = time.perf_counter()
+    t_loop, c_loop = time.perf_counter(), time.process_time()
     for step in range(start, total):
         if ctx.should_stop():
             save(step)
@@ -403,7 +410,7 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
             ctx.report(done, total, report, _preview_png(rgb), force=True)
         else:
             ctx.report(done, total, report)
-    loop_s = time.perf_counter() - t_loop
+    loop_s, loop_cpu = time.perf_counter() - t_loop, time.process_time() - c_loop
     steps_run = total - start
 
     net.eval()
@@ -426,6 +433,7 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
             },
             "skinning": cfg.skinning,
             "seconds_per_step": loop_s / steps_run if steps_run else None,
+            "cpu_seconds_per_step": loop_cpu / steps_run if steps_run else None,
             "seconds_this_run": time.perf_counter() - t_start,
             "final_losses": {k: float(v.detach()) for k, v in terms.items()},
             "nc_scale": rest.nc_scale,

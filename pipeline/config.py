@@ -182,11 +182,11 @@ class DynamicConfig(_Section):
         "clamped", description="rest-pose cotangent weights of the ARAP term"
     )
     w_depth: float = Field(
-        0.0,
+        30.0,
         ge=0,
         description="weight of a penalty on vertex motion along the reference view axis "
-        "(mean squared, in object radii; not in the paper): a prior for the direction a "
-        "single view cannot see when SDS guidance is off (0 = off)",
+        "(mean squared, in object radii; not in the paper, paper preset 0): a prior for the "
+        "direction a single view cannot see while SDS guidance is off (0 = off)",
     )
     normal_consistency: bool = Field(True, description="use normal consistency (ablation)")
     w_normal: float = Field(10.0, ge=0, description="normal-consistency weight (paper 10)")
@@ -311,6 +311,7 @@ _PAPER: dict[str, Any] = {
     "dynamic.lr": 3.2e-4,
     "dynamic.lr_final_factor": 1.0,  # the paper states one rate and no schedule
     "dynamic.time_warmup": 0.0,  # no curriculum in the paper
+    "dynamic.w_depth": 0.0,  # not in the paper (its SDS constrains depth)
 }
 
 

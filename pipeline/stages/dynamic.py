@@ -267,11 +267,12 @@ def sample_frames(rng: np.random.Generator, window: int, k: int) -> np.ndarray:
 def _preview_png(rgb: Tensor, max_side: int = 128) -> bytes:
     import cv2
 
-    img = (rgb.detach().clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
+    img = np.asarray((rgb.detach().clamp(0, 1).cpu().numpy() * 255).round(), np.uint8)
     h, w = img.shape[:2]
     s = min(1.0, max_side / max(h, w))
     if s < 1:
-        img = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), cv2.INTER_AREA)
+        size = (max(1, round(w * s)), max(1, round(h * s)))
+        img = np.asarray(cv2.resize(img, size, interpolation=cv2.INTER_AREA), np.uint8)
     ok, data = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
     return data.tobytes() if ok else b""
 
@@ -298,27 +299,25 @@ class _Objective:
         cfg, rest = self.cfg, self.rest
         sel = torch.as_tensor(idx, dtype=torch.long, device=self.times.device)
         sk, dg = rest.deform(net, self.times[sel])
-        ref = mask = None
-        first_rgb = None
+        refs: list[Tensor] = []
+        masks: list[Tensor] = []
+        rgbs: list[Tensor] = []
         for j, i in enumerate(idx.tolist()):
             out = render(rest.frame_gaussians(dg, j), self.camera, WHITE, backend=cfg.backend)
-            r = rgb_l2(out.rgb, self.target_rgb[i])
-            m = mask_l2(out.alpha, self.target_mask[i])
-            ref = r if ref is None else ref + r
-            mask = m if mask is None else mask + m
-            if first_rgb is None:
-                first_rgb = out.rgb
-        n = float(len(idx))
-        terms: dict[str, Tensor] = {"ref": ref / n, "mask": mask / n}
+            refs.append(rgb_l2(out.rgb, self.target_rgb[i]))
+            masks.append(mask_l2(out.alpha, self.target_mask[i]))
+            rgbs.append(out.rgb)
+        terms: dict[str, Tensor] = {
+            "ref": torch.stack(refs).mean(),
+            "mask": torch.stack(masks).mean(),
+        }
         total = cfg.w_ref * terms["ref"] + cfg.w_mask * terms["mask"]
         if rest.arap is not None:
             terms["arap"] = arap_energy(rest.arap, sk.verts, sk.rotation_matrices()).mean()
             total = total + cfg.w_arap * terms["arap"]
         if cfg.normal_consistency and cfg.w_normal > 0:
-            nc = sum(
-                normal_consistency(sk.verts[j], rest.faces, rest.pairs) for j in range(len(idx))
-            )
-            terms["normal"] = nc / n * rest.nc_scale
+            nc = [normal_consistency(sk.verts[j], rest.faces, rest.pairs) for j in range(len(idx))]
+            terms["normal"] = torch.stack(nc).mean() * rest.nc_scale
             total = total + cfg.w_normal * terms["normal"]
         if cfg.w_depth > 0:
             dz = (sk.verts - rest.verts) @ self.view_axis  # [F, V]
@@ -326,7 +325,7 @@ class _Objective:
             total = total + cfg.w_depth * terms["depth"]
         if cfg.skinning == "hybrid":
             terms["eta"] = sk.eta.detach().mean()  # reported, not a loss
-        return total, terms, first_rgb
+        return total, terms, rgbs[0]
 
 
 # -- the stage ----------------------------------------------------------------------------
@@ -511,9 +510,12 @@ def _evaluate(
     rest_alpha = rest_out.alpha.cpu().numpy()
     p, iou, p0, iou0 = [], [], [], []
     for i in range(result.n_frames):
-        g = result.frame_gaussians(i)
+        f = result.frame_gaussians(i)
+        dev = rest.verts.device
         g = Gaussians(
-            *(x.to(rest.verts.device) for x in (g.means, g.quats_wxyz, g.scales)),
+            f.means.to(dev),
+            f.quats_wxyz.to(dev),
+            f.scales.to(dev),
             rest.rest_gaussians.opacities,
             rest.rest_gaussians.colors,
         )
@@ -543,9 +545,9 @@ def _evaluate(
 def save_result(result: DynamicResult, stage_dir: Path) -> None:
     """``result.npz`` (everything but the metrics, uncompressed) and ``metrics.json``."""
     m, sg = result.rest_mesh, result.gaussians
-    arrays = {
+    arrays: dict[str, np.ndarray] = {
         "times": result.times.astype(np.float32),
-        "fps": np.float64(result.fps),
+        "fps": np.asarray(result.fps, np.float64),
         "verts": result.verts,
         "vert_rot_log": result.vert_rot_log,
         "gs_means": result.gs_means,
@@ -561,7 +563,7 @@ def save_result(result: DynamicResult, stage_dir: Path) -> None:
         "sg_log_scales": sg.log_scales.detach().cpu().float().numpy(),
         "sg_opacity_logit": sg.opacity_logit.detach().cpu().float().numpy(),
         "sg_colors": sg.colors.detach().cpu().float().numpy(),
-        "sg_thickness": np.float64(sg.thickness),
+        "sg_thickness": np.asarray(sg.thickness, np.float64),
     }
     if m.vert_colors is not None:
         arrays["vert_colors"] = m.vert_colors.detach().cpu().float().numpy()

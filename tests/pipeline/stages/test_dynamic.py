@@ -1,0 +1,317 @@
+"""The dynamic stage on a tiny synthetic scene, through the runner: contract shapes, the rest
+pose at step 0, learning, graph cache, stop/resume and SIGKILL/resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.config import preset
+from pipeline.deform import load_graph, skin
+from pipeline.geometry.binding import surface_gaussians_to_gaussians
+from pipeline.runner import CollectingSink, StageInterrupted, read_manifest, run_pipeline, run_stage
+from pipeline.stages import dynamic
+from pipeline.stages.artifacts import load_preprocess, load_refine
+
+T = 4
+SMALL = [
+    f"preprocess.n_frames={T}",
+    "preprocess.resolution=64",
+    "coarse.grid=40",
+    "coarse.target_faces=400",
+    "refine.steps=10",
+    "dynamic.n_nodes=24",
+    "dynamic.graph=dijkstra",
+    "dynamic.width=32",
+    "dynamic.depth=2",
+    "dynamic.skips=[1]",
+    "dynamic.pos_freqs=2",
+    "dynamic.time_freqs=2",
+    "dynamic.frames_per_step=2",
+    "dynamic.lr=0.005",
+    "checkpoint_every=5",
+]
+STEPS = 80
+STATIC = ("input", "input.json", "config.json", "preprocess", "coarse", "refine")
+
+
+def _cfg(*extra: str):
+    return preset().with_overrides([*SMALL, f"dynamic.steps={STEPS}", *extra])
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    from pipeline.synthetic import get_scene, write_dataset
+
+    d = tmp_path_factory.mktemp("bend")
+    write_dataset(get_scene("bend"), d, n_frames=T, resolution=64, supersample=1)
+    return d
+
+
+@pytest.fixture(scope="module")
+def done_job(tmp_path_factory, scene):
+    job = tmp_path_factory.mktemp("job")
+    sink = CollectingSink()
+    run_pipeline(scene / "ref_rgba", job, _cfg(), until="dynamic", sink=sink)
+    return job, sink
+
+
+def _static_copy(job: Path, dest: Path, with_graph: bool = False) -> Path:
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in STATIC:
+        src = job / name
+        if src.is_dir():
+            shutil.copytree(src, dest / name)
+        else:
+            shutil.copy2(src, dest / name)
+    if with_graph:
+        (dest / "dynamic").mkdir()
+        shutil.copy2(job / "dynamic" / "graph.npz", dest / "dynamic" / "graph.npz")
+    return dest
+
+
+def test_output_follows_the_contract(done_job):
+    job, sink = done_job
+    res = dynamic.load(job / "dynamic")
+    ref = load_refine(job / "refine")
+    V, N = ref.mesh.n_verts, ref.gaussians.n
+    assert res.n_frames == T
+    assert res.verts.shape == (T, V, 3) and res.vert_rot_log.shape == (T, V, 3)
+    assert res.gs_means.shape == (T, N, 3) and res.gs_scales.shape == (T, N, 3)
+    assert res.gs_quats_wxyz.shape == (T, N, 4)
+    assert res.gs_opacities.shape == (N,) and res.gs_colors.shape == (N, 3)
+    for a in (res.verts, res.vert_rot_log, res.gs_means, res.gs_quats_wxyz, res.gs_scales):
+        assert a.dtype == np.float32 and np.isfinite(a).all()
+    np.testing.assert_allclose(np.linalg.norm(res.gs_quats_wxyz, axis=-1), 1.0, atol=1e-5)
+    assert (res.gs_scales > 0).all()
+    assert 0 <= res.gs_opacities.min() and res.gs_opacities.max() <= 1
+    assert 0 <= res.gs_colors.min() and res.gs_colors.max() <= 1
+    np.testing.assert_allclose(res.times, np.arange(T) / (T - 1), atol=1e-7)
+    assert res.fps > 0
+    # the frozen appearance and the rest mesh are the refine stage's
+    torch.testing.assert_close(res.rest_mesh.verts, ref.mesh.verts.float())
+    assert torch.equal(res.rest_mesh.faces, ref.mesh.faces.long())
+    torch.testing.assert_close(res.gaussians.colors, ref.gaussians.colors.float())
+    torch.testing.assert_close(
+        torch.from_numpy(res.gs_opacities), torch.sigmoid(ref.gaussians.opacity_logit.float())
+    )
+    d = job / "dynamic"
+    for name in ("result.npz", "graph.npz", "net.pt", "metrics.json", "manifest.json"):
+        assert (d / name).is_file(), name
+    assert not (d / "checkpoint.pt").exists()
+    assert sorted(p.name for p in (d / "ref_render").glob("*.png")) == [
+        f"frame_{i:04d}.png" for i in range(T)
+    ]
+    m = json.loads((d / "metrics.json").read_text())
+    assert len(m["ref_psnr"]) == T and m["ref_psnr_mean"] == pytest.approx(np.mean(m["ref_psnr"]))
+    assert m["graph"]["nodes"] == 24 and m["graph"]["metric"] == "geodesic:dijkstra"
+    reports = [p for p in sink.reports if p.stage == "dynamic"]
+    assert reports[-1].step == STEPS and {"ref", "mask", "arap", "normal"} <= set(
+        reports[-1].losses
+    )
+    # the network file reproduces the stored frames
+    net = dynamic.load_network(d)
+    g = load_graph(d / "graph.npz")
+    with torch.no_grad():
+        tf = net(g.node_positions.float(), torch.from_numpy(res.times))
+        sk = skin(res.rest_mesh.verts.float(), g, tf, "hybrid")
+    np.testing.assert_allclose(sk.verts.numpy(), res.verts, atol=1e-5)
+
+
+def test_a_short_run_learns_the_motion(done_job):
+    job, _ = done_job
+    m = dynamic.load(job / "dynamic").metrics
+    # bend: the rest pose fits frame 0 only; 80 steps of a tiny net must gain on the others
+    gain = np.array(m["ref_psnr"]) - np.array(m["rest_psnr"])
+    assert gain[1:].mean() > 3.0, (m["ref_psnr"], m["rest_psnr"])
+    assert m["ref_mask_iou_mean"] > m["rest_mask_iou_mean"] + 0.02
+    assert m["max_vertex_motion"] > 0.02
+
+
+def test_step_zero_is_the_rest_pose(done_job, tmp_path):
+    job, _ = done_job
+    j = _static_copy(job, tmp_path / "j", with_graph=True)
+    run_stage(j, "dynamic", _cfg("dynamic.steps=0"))
+    res = dynamic.load(j / "dynamic")
+    ref = load_refine(j / "refine")
+    rest = ref.mesh.verts.float().numpy()
+    # identity node transforms: float32 rounding of Σ w = 1 is all that may differ
+    assert np.abs(res.verts - rest[None]).max() < 1e-6
+    assert np.count_nonzero(res.vert_rot_log) == 0
+    g = surface_gaussians_to_gaussians(ref.mesh.verts.float(), ref.mesh.faces, ref.gaussians)
+    for i in range(T):
+        assert np.abs(res.gs_means[i] - g.means.numpy()).max() < 1e-6
+        assert np.abs(res.gs_scales[i] - g.scales.numpy()).max() < 1e-7
+        dots = np.abs((res.gs_quats_wxyz[i] * g.quats_wxyz.numpy()).sum(-1))
+        assert dots.min() > 1 - 1e-6
+    m = res.metrics
+    np.testing.assert_allclose(m["ref_psnr"], m["rest_psnr"], atol=1e-3)
+    assert m["graph"]["cached"] is True  # the graph came from graph.npz
+
+
+def test_graph_cache_is_keyed_by_config(done_job, tmp_path):
+    job, _ = done_job
+    j = _static_copy(job, tmp_path / "j", with_graph=True)
+    run_stage(j, "dynamic", _cfg("dynamic.steps=0", "dynamic.graph=euclidean"))
+    g = json.loads((j / "dynamic" / "metrics.json").read_text())["graph"]
+    assert g["cached"] is False and g["metric"] == "euclidean"
+    assert load_graph(j / "dynamic" / "graph.npz").metric == "euclidean"
+
+
+def test_stop_and_resume_equals_a_straight_run(done_job, tmp_path):
+    job, _ = done_job
+    j = _static_copy(job, tmp_path / "j", with_graph=True)
+    calls = {"n": 0}
+
+    def stop_after_12():
+        calls["n"] += 1
+        return calls["n"] > 12
+
+    cfg = _cfg("dynamic.steps=20")
+    with pytest.raises(StageInterrupted) as exc:
+        run_stage(j, "dynamic", cfg, should_stop=stop_after_12)
+    assert exc.value.step == 12
+    assert (j / "dynamic" / "checkpoint.pt").exists()
+    sink = CollectingSink()
+    run_stage(j, "dynamic", cfg, sink=sink)
+    assert sink.started == [("dynamic", 12)]
+    resumed = dynamic.load(j / "dynamic")
+    assert resumed.metrics["resumed_from_step"] == 12
+    k = _static_copy(job, tmp_path / "k", with_graph=True)
+    run_stage(k, "dynamic", cfg)
+    straight = dynamic.load(k / "dynamic")
+    np.testing.assert_allclose(resumed.verts, straight.verts, atol=1e-6)
+    np.testing.assert_allclose(resumed.gs_means, straight.gs_means, atol=1e-6)
+
+
+def test_sigkill_during_dynamic_resumes_from_the_last_checkpoint(done_job, scene, tmp_path):
+    job, _ = done_job
+    j = _static_copy(job, tmp_path / "j")
+    steps = 150
+    sets = [*SMALL, f"dynamic.steps={steps}"]
+    cli = "import sys; from pipeline.cli import main; sys.exit(main())"
+    cmd = [sys.executable, "-c", cli, "run", str(scene / "ref_rgba"), "--out", str(j),
+           "--until", "dynamic", "--quiet"]  # fmt: skip
+    for s in sets:
+        cmd += ["--set", s]
+    proc = subprocess.Popen(cmd, env=dict(os.environ), stderr=subprocess.PIPE)
+    ckpt = j / "dynamic" / "checkpoint.pt"
+    deadline = time.monotonic() + 120
+    try:
+        while not ckpt.exists():
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            assert time.monotonic() < deadline, "no dynamic checkpoint within 120 s"
+            time.sleep(0.05)
+        time.sleep(0.3)  # let it get a bit further than the first checkpoint
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    assert read_manifest(j / "dynamic") is None  # it did not finish
+    saved = torch.load(ckpt, map_location="cpu", weights_only=True)["step"]
+    assert 0 < saved < steps and saved % 5 == 0
+    sink = CollectingSink()
+    run_pipeline(scene / "ref_rgba", j, preset().with_overrides(sets), until="dynamic", sink=sink)
+    skipped = {s for s, was_skipped, _ in sink.finished if was_skipped}
+    assert skipped == {"preprocess", "coarse", "refine"}
+    assert sink.started == [("dynamic", saved)]
+    m = dynamic.load(j / "dynamic").metrics
+    assert m["resumed_from_step"] == saved and m["steps"] == steps
+    reports = [p.step for p in sink.reports if p.stage == "dynamic"]
+    assert reports[0] > saved and reports[-1] == steps
+
+
+def test_rejects_guidance_it_does_not_have(done_job, tmp_path):
+    from pipeline.stages.errors import GuidanceUnavailable
+
+    j = _static_copy(done_job[0], tmp_path / "j")
+    with pytest.raises(GuidanceUnavailable):
+        run_stage(j, "dynamic", _cfg("dynamic.guidance=zero123"))
+
+
+def test_frame_sampling_curriculum():
+    cfg = preset().with_overrides(["dynamic.frames_per_step=3", "dynamic.time_warmup=0.5"]).dynamic
+    windows = [dynamic.frame_window(s, 100, 16, cfg) for s in range(100)]
+    assert windows[0] == 3 and windows[-1] == 16 and windows[49] == 16
+    assert all(a <= b for a, b in zip(windows, windows[1:]))
+    assert dynamic.frame_window(0, 100, 16, cfg.model_copy(update={"time_warmup": 0.0})) == 16
+    rng = np.random.default_rng(0)
+    for w in (3, 5, 16):
+        idx = dynamic.sample_frames(rng, w, 3)
+        assert len(set(idx.tolist())) == 3 and idx.max() < w
+    assert dynamic.sample_frames(rng, 2, 3).tolist() == [0, 1]
+    a = dynamic.sample_frames(np.random.default_rng(7), 16, 4)
+    b = dynamic.sample_frames(np.random.default_rng(7), 16, 4)
+    assert a.tolist() == b.tolist()
+
+
+def test_config_presets_and_ablation_switches():
+    paper = preset("paper").dynamic
+    assert (paper.n_nodes, paper.k, paper.steps, paper.frames_per_step) == (1024, 4, 2000, 8)
+    assert paper.lr == pytest.approx(3.2e-4) and (paper.width, paper.depth) == (256, 8)
+    assert (paper.w_ref, paper.w_mask, paper.w_normal, paper.w_sds) == (5000, 500, 10, 0.1)
+    assert 1 <= paper.w_arap <= 10 and paper.graph == "heat" and paper.skinning == "hybrid"
+    pv = preset().with_overrides(["dynamic.arap=off", "dynamic.graph=euclidean"]).dynamic
+    assert pv.arap is False and pv.graph == "euclidean"
+    with pytest.raises(ValueError):
+        preset().with_overrides(["dynamic.skips=[4]"])  # preview depth is 4
+    with pytest.raises(ValueError):
+        preset().with_overrides(["dynamic.skinning=linear"])
+    cfg = preset().with_overrides(["dynamic.skinning=dqs"])
+    assert cfg.stage_hash("dynamic") != preset().stage_hash("dynamic")
+    assert cfg.stage_hash("refine") == preset().stage_hash("refine")
+
+
+def test_load_reads_back_what_was_saved(done_job, tmp_path):
+    job, _ = done_job
+    res = dynamic.load(job / "dynamic")
+    out = tmp_path / "copy"
+    out.mkdir()
+    dynamic.save_result(res, out)
+    back = dynamic.load(out)
+    for name in ("verts", "vert_rot_log", "gs_means", "gs_quats_wxyz", "gs_scales", "times"):
+        assert np.array_equal(getattr(back, name), getattr(res, name)), name
+    assert back.metrics == res.metrics and back.fps == res.fps
+    assert back.gaussians.thickness == res.gaussians.thickness
+    pre = load_preprocess(job / "preprocess")
+    assert back.n_frames == pre.frames.n_frames
+    with pytest.raises(dynamic.DynamicStageError):
+        dynamic.load(tmp_path / "nothing")
+
+
+@pytest.mark.slow
+def test_preview_learns_the_bend_scene(tmp_path):
+    """The preview preset end to end on a 128² bend (bench/dynamic.py runs the 256² suite)."""
+    from pipeline.stages.dynamic_eval import GroundTruth, evaluate
+    from pipeline.synthetic import get_scene, write_dataset
+
+    data = tmp_path / "bend"
+    write_dataset(get_scene("bend"), data, n_frames=8, resolution=128)
+    job = tmp_path / "job"
+    cfg = preset().with_overrides(["preprocess.n_frames=8", "preprocess.resolution=128"])
+    run_pipeline(data / "ref.mp4", job, cfg, until="dynamic")
+    res = dynamic.load(job / "dynamic")
+    pre = load_preprocess(job / "preprocess")
+    score = evaluate(
+        res.verts,
+        res.rest_mesh.verts.numpy(),
+        res.rest_mesh.faces.numpy(),
+        None,
+        pre.record,
+        GroundTruth.load(data),
+        chamfer_samples=10_000,
+    )
+    assert res.metrics["ref_psnr_mean"] > 28
+    assert score["chamfer_learned_hi"] < 0.5 * score["chamfer_static_hi"]

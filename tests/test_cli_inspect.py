@@ -4,10 +4,8 @@
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,22 +13,10 @@ import pytest
 
 from pipeline.cli import main
 
-EJ = Path(__file__).parent / "pipeline" / "stages" / "export_job.py"
-
-
-def _ej():
-    name = "dm4d_test_export_job"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, EJ)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
 
 @pytest.fixture(scope="session")
-def job(tmp_path_factory) -> Path:
-    return _ej().finished_job(tmp_path_factory.getbasetemp() / "dm4d_export_job")
+def job(export_job) -> Path:
+    return export_job
 
 
 @pytest.fixture(scope="session")

@@ -3,8 +3,6 @@ stage's own renders), frame lists, the mesh view, help and one-line errors."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import cv2
@@ -14,22 +12,10 @@ import pytest
 from pipeline.cli import main
 from pipeline.cli.render import CliError, parse_frames
 
-EJ = Path(__file__).parent / "pipeline" / "stages" / "export_job.py"
-
-
-def _ej():
-    name = "dm4d_test_export_job"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, EJ)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
 
 @pytest.fixture(scope="session")
-def job(tmp_path_factory) -> Path:
-    return _ej().finished_job(tmp_path_factory.getbasetemp() / "dm4d_export_job")
+def job(export_job) -> Path:
+    return export_job
 
 
 def _rgb(path: Path) -> np.ndarray:
@@ -54,15 +40,17 @@ def test_help_documents_every_option(capsys):
         assert opt in out
 
 
-def test_reference_view_matches_the_dynamic_stage_renders(job, tmp_path, capsys):
+def test_reference_view_matches_the_dynamic_stage_renders(
+    job, tmp_path, capsys, export_job_helpers
+):
     """The file really holds the model: rendering result.usdc from the reference camera
     gives the dynamic stage's own reference-view renders (PSNR >= 40 dB)."""
     out = tmp_path / "ref"
-    res = _ej().RES
+    res = export_job_helpers.RES
     assert main(["render", str(job), "--azimuth", "0", "--elevation", "0", "--res", str(res),
                  "--out", str(out)]) == 0  # fmt: skip
     assert "wrote 4 PNGs" in capsys.readouterr().out
-    T = _ej().N_FRAMES
+    T = export_job_helpers.N_FRAMES
     assert sorted(p.name for p in out.iterdir()) == [f"frame_{t:04d}.png" for t in range(T)]
     ref_dir = job / "dynamic" / "ref_render"
     name = "frame_{:04d}.png".format

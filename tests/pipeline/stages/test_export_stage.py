@@ -26,25 +26,10 @@ from pipeline.geometry.binding import surface_gaussians_to_gaussians
 from pipeline.runner import CollectingSink, StageInterrupted, run_stage
 from pipeline.stages import dynamic, export, preprocess, refine
 
-EJ = Path(__file__).with_name("export_job.py")
-
-
-def _ej():
-    import importlib.util
-    import sys
-
-    name = "dm4d_test_export_job"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, EJ)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
 
 @pytest.fixture(scope="session")
-def job(tmp_path_factory) -> Path:
-    return _ej().finished_job(tmp_path_factory.getbasetemp() / "dm4d_export_job")
+def job(export_job) -> Path:
+    return export_job
 
 
 @pytest.fixture(scope="session")
@@ -176,10 +161,10 @@ def test_glb_holds_the_same_animation(job, stage):
     assert len(geom.faces) == len(anim.faces)
 
 
-def test_preview_is_h264_reference_beside_input_then_turntable(job, dyn):
+def test_preview_is_h264_reference_beside_input_then_turntable(job, dyn, export_job_helpers):
     import cv2
 
-    ej = _ej()
+    ej = export_job_helpers
     frames, codec, fps = read_mp4(job / "export" / "preview.mp4")
     T, R = dyn.verts.shape[0], ej.RES
     assert codec == "h264" and fps == pytest.approx(dyn.fps)
@@ -206,10 +191,10 @@ def test_turntable_schedule():
     assert [t for _, t in export.turntable_schedule(3, 9)] == [0, 3, 6]
 
 
-def test_rerun_is_skipped_and_interrupt_restarts(job, tmp_path):
+def test_rerun_is_skipped_and_interrupt_restarts(job, tmp_path, export_job_helpers):
     import shutil
 
-    cfg = _ej().tiny_config()
+    cfg = export_job_helpers.tiny_config()
     sink = CollectingSink()
     run_stage(job, "export", cfg, sink=sink)
     assert sink.finished[-1][:2] == ("export", True)

@@ -37,9 +37,9 @@ def register_api(subparsers: Any) -> None:
         help="run the HTTP API against REDIS_URL (no worker)",
         description="Serve the dm4d HTTP API (uvicorn). Settings come from DM4D_* variables.",
     )
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--log-level", default="info")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="port to bind (default 8000)")
+    p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
     p.set_defaults(func=_api)
 
 
@@ -66,9 +66,13 @@ def register_serve(subparsers: Any) -> None:
             "stops everything: running stages checkpoint and are requeued."
         ),
     )
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000, help="0 picks a free port")
-    p.add_argument("--data-dir", default=os.environ.get("DM4D_DATA_DIR", "dm4d-data"))
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="0 picks a free port (default 8000)")
+    p.add_argument(
+        "--data-dir",
+        default=os.environ.get("DM4D_DATA_DIR", "dm4d-data"),
+        help="job folders, Redis data and logs (default $DM4D_DATA_DIR or ./dm4d-data)",
+    )
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument(
         "--stage-runner",

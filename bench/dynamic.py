@@ -49,6 +49,7 @@ VARIANTS: dict[str, list[str]] = {
     "euclidean": ["dynamic.graph=euclidean"],
     "arap_off": ["dynamic.arap=off"],
     "nc_off": ["dynamic.normal_consistency=off"],
+    "depth_off": ["dynamic.w_depth=0"],  # without the depth prior (not in the paper)
 }
 DEFAULT_VARIANTS = ("default", "lbs", "dqs", "euclidean", "arap_off")
 QUICK = ["dynamic.steps=60", "refine.steps=60", "coarse.target_faces=1500"]

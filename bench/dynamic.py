@@ -25,6 +25,9 @@ normalised world from the preprocess crop record):
 Targets (issue 5, preview preset, 256²): ref_psnr >= 28 dB mean, chamfer_learned_hi <=
 0.5 · chamfer_static_hi, seconds <= 600 per scene.
 
+Variants: default (hybrid skinning, heat geodesics, ARAP + normal consistency, depth prior),
+lbs, dqs, euclidean, arap_off, nc_off (Table 2 of the paper), depth_off (w_depth = 0).
+
     .venv/bin/python bench/dynamic.py [--json PATH] [--scenes bend,twist]
         [--variants default,lbs,dqs,euclidean,arap_off] [--ablation-scenes twist] [--quick]
 """

@@ -30,22 +30,13 @@ from pipeline.export.result import (
     FrameStream,
     ResultFrame,
     ResultStatic,
+    as_frame_stream,
     bounds,
     srgb_to_linear,
 )
 from pipeline.geometry.mesh_ops import vertex_normals
 
 log = logging.getLogger(__name__)
-
-
-def _stream(source: AnimatedResult | FrameStream) -> FrameStream:
-    if isinstance(source, AnimatedResult):
-        return source.stream()
-    if isinstance(source, FrameStream):
-        return source
-    raise ExportError(
-        f"source must be an AnimatedResult or a FrameStream, got {type(source).__name__}"
-    )
 
 
 def _normals(verts: np.ndarray, faces_t: torch.Tensor) -> np.ndarray:
@@ -94,7 +85,7 @@ def write_glb(
     """
     import pygltflib as g
 
-    stream = _stream(source)
+    stream = as_frame_stream(source)
     path = Path(path)
     if path.suffix != ".glb":
         raise ExportError(f"path must end in .glb, got {path}")
@@ -306,7 +297,7 @@ def write_mesh_sequence(
 ) -> list[Path]:
     """One mesh file per frame, ``<directory>/<stem>_0000.<fmt>`` ..., with vertex normals
     and (sRGB) vertex colours. Each file is written whole, then renamed into place."""
-    stream = _stream(source)
+    stream = as_frame_stream(source)
     writer = {"obj": _write_obj, "ply": _write_ply}.get(fmt)
     if writer is None:
         raise ExportError(f"fmt must be 'obj' or 'ply', got {fmt!r}")

@@ -419,3 +419,14 @@ class AnimatedResult:
 
 
 _STATIC_FIELDS = tuple(f.name for f in fields(ResultStatic))
+
+
+def as_frame_stream(source: AnimatedResult | FrameStream) -> FrameStream:
+    """The frames of a whole result, or the stream itself (what the writers consume)."""
+    if isinstance(source, AnimatedResult):
+        return source.stream()
+    if isinstance(source, FrameStream):
+        return source
+    raise ExportError(
+        f"source must be an AnimatedResult or a FrameStream, got {type(source).__name__}"
+    )

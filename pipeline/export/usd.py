@@ -44,6 +44,7 @@ from pipeline.export.result import (
     FrameStream,
     ResultFrame,
     ResultStatic,
+    as_frame_stream,
     bounds,
     linear_to_srgb,
     srgb_to_linear,
@@ -132,16 +133,6 @@ class WrittenUsd:
     seconds: float
     thumbnail: Path | None
     warnings: tuple[Problem, ...]
-
-
-def _as_stream(source: AnimatedResult | FrameStream) -> FrameStream:
-    if isinstance(source, AnimatedResult):
-        return source.stream()
-    if isinstance(source, FrameStream):
-        return source
-    raise ExportError(
-        f"source must be an AnimatedResult or a FrameStream, got {type(source).__name__}"
-    )
 
 
 def _partial_path(path: Path) -> Path:
@@ -334,7 +325,7 @@ def write_usd(
     input is malformed or :func:`validate_usd` finds an error (``check_binding=False``
     skips its "centres lie on the bound mesh" check, for results built another way).
     """
-    stream = _as_stream(source)
+    stream = as_frame_stream(source)
     path = Path(path)
     if path.suffix not in USD_SUFFIXES:
         raise ExportError(f"path must end in one of {USD_SUFFIXES} (crate files), got {path}")

@@ -138,6 +138,7 @@ class _RenderCPU(torch.autograd.Function):
             tiles_x,
             ALPHA_MAX,
             T_MIN,
+            colors.dtype == torch.float32,
             record,
             stream_start,
             *stream,

@@ -4,7 +4,9 @@ Imported lazily by ``pipeline.render.cpu`` (importing numba costs ~0.5 s). Every
 compiled once and cached on disk (``cache=True``; ``NUMBA_CACHE_DIR`` moves the cache).
 All arithmetic is float64 whatever the caller's dtype: the keep/skip decisions (power
 threshold, boxes, depth order) are then the reference's up to ~1e-15, so both backends
-composite the same (Gaussian, pixel) pairs.
+composite the same (Gaussian, pixel) pairs. One exception: for float32 callers the
+forward evaluates exp(power) in float32 (``exp32``; relative error ~6e-8, the resolution
+of the float32 result, ~10% of the forward's time).
 
 Data layout:
 - ``cam`` float64 [16]: R (9, row-major), t (3), fx, fy, cx, cy;
@@ -402,6 +404,7 @@ def rasterize_fwd(
     tiles_x,
     alpha_max,
     t_min,
+    exp32,
     record,
     stream_start,
     s_pix,
@@ -417,7 +420,9 @@ def rasterize_fwd(
     ``exp(power)`` (``s_ex``, float64), tile t's run starting at ``stream_start[t]``,
     entry e's contributions at ``[e_begin[e], e_end[e])``. The stream arrays are sized by
     the bound of ``stream_capacity``; pages never written are never touched (allocate
-    them with ``np.empty``), so they cost memory per contribution, not per bound."""
+    them with ``np.empty``), so they cost memory per contribution, not per bound.
+    ``exp32`` evaluates exp(power) in float32 (for float32 callers), the rest stays
+    float64."""
     C = colors.shape[1]
     rgb3 = C == 3
     out_rgb = np.empty((height, width, C))
@@ -479,7 +484,10 @@ def rasterize_fwd(
                     power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
                     if power < pmin:
                         continue
-                    ex = math.exp(power)
+                    if exp32:  # float32 callers: exp to float32 precision (~10% faster)
+                        ex = np.float64(math.exp(np.float32(power)))
+                    else:
+                        ex = math.exp(power)
                     alpha = min(alpha_max, opa * ex)
                     tr = trans[li]
                     t_next = tr * (1.0 - alpha)
@@ -603,11 +611,11 @@ def rasterize_bwd(
             cc = params[g, 4]
             opa = params[g, 5]
             z = params[g, 7]
-            d_mx = 0.0
-            d_my = 0.0
-            d_a = 0.0
-            d_b = 0.0
-            d_c = 0.0
+            m_x = 0.0  # first and second moments of d_p over the entry's pixels
+            m_y = 0.0
+            m_xx = 0.0
+            m_xy = 0.0
+            m_yy = 0.0
             d_o = 0.0
             d_z = 0.0
             for k in range(C):
@@ -654,17 +662,20 @@ def rasterize_bwd(
                     d_alpha = (cg - bh) * t_i + ga_pix[li] * t_final[li] * inv_om
                     d_o += ex * d_alpha
                     d_p = alpha * d_alpha
-                    d_mx += d_p * (ca * dx + cb * dy)
-                    d_my += d_p * (cb * dx + cc * dy)
-                    d_a -= 0.5 * d_p * dx * dx
-                    d_b -= d_p * dx * dy
-                    d_c -= 0.5 * d_p * dy * dy
+                    pdx = d_p * dx
+                    pdy = d_p * dy
+                    m_x += pdx
+                    m_y += pdy
+                    m_xx += pdx * dx
+                    m_xy += pdx * dy
+                    m_yy += pdy * dy
             row = r0 + e
-            grads[row, 0] = d_mx
-            grads[row, 1] = d_my
-            grads[row, 2] = d_a
-            grads[row, 3] = d_b
-            grads[row, 4] = d_c
+            # d power / d(mx, my, a, b, c) = (a dx + b dy, b dx + c dy, -dx²/2, -dx dy, -dy²/2)
+            grads[row, 0] = ca * m_x + cb * m_y
+            grads[row, 1] = cb * m_x + cc * m_y
+            grads[row, 2] = -0.5 * m_xx
+            grads[row, 3] = -m_xy
+            grads[row, 4] = -0.5 * m_yy
             grads[row, 5] = d_o
             grads[row, 6] = d_z
             if rgb3:

@@ -137,7 +137,8 @@ def test_auto_uses_the_cpu_kernels_for_cpu_tensors(monkeypatch):
     assert calls == [1]
     ref = render(_g(), CAM, backend="reference")
     assert calls == [1]
-    assert torch.equal(auto.rgb, ref.rgb)
+    # float32 callers: exp is evaluated in float32 by the kernels (1 ulp of the result)
+    torch.testing.assert_close(auto.rgb, ref.rgb, rtol=1e-6, atol=1e-7)
 
 
 def test_outputs_have_documented_shapes_and_dtype():

@@ -164,6 +164,10 @@ class _RenderCPU(torch.autograd.Function):
         W, H, tiles_x, background, dt = ctx.meta
         row_start = np.zeros(used.shape[0] + 1, np.int64)
         np.cumsum(used, out=row_start[1:])
+        n_col = k.N_GEOM + colors_r.shape[1]
+        by_rank = np.zeros((order.shape[0], n_col))
+        # one thread runs the tiles in order: rows go straight into their ranks (same bits)
+        direct = k.nb.get_num_threads() == 1
         per_entry = k.rasterize_bwd(
             params_r,
             colors_r,
@@ -181,9 +185,13 @@ class _RenderCPU(torch.autograd.Function):
             _f64(g_depth[..., 0]),
             _f64(g_alpha[..., 0]),
             grad_rows,
+            direct,
+            by_rank,
         )
-        g2d = k.reduce_entry_grads(per_entry, row_start, offsets, entries, order, m.shape[0])
+        if not direct:
+            k.sum_entry_rows(per_entry, row_start, offsets, entries, by_rank)
         del per_entry
+        g2d = k.scatter_ranks(by_rank, order, m.shape[0])
         g_means, g_quats, g_scales = k.project_bwd(m, q, s, camv, W, H, EPS2D, visible, g2d)
         out = [
             torch.from_numpy(a).to(dt)

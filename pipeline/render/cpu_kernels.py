@@ -25,7 +25,8 @@ its pixels are done. The forward records every composited (entry, pixel) with it
 exp(power) (a "contribution stream"); the backward replays that stream entry by entry,
 back to front, recovering T_i = T_{i+1} / (1 - alpha_i) from the final transmittance,
 without evaluating boxes, thresholds or exp again. Gradients go into one row per processed
-tile entry (no write races), summed per Gaussian by ``reduce_entry_grads``: results do not
+tile entry (no write races), summed per Gaussian by ``sum_entry_rows`` (or added in place
+when one thread runs the tiles in order): results do not
 depend on the thread count.
 """
 
@@ -144,7 +145,7 @@ def _quat_matrix(quats, i):  # pragma: no cover - compiled
 def project_bwd(means, quats, scales, cam, width, height, eps2d, visible, g2d):
     """Gradients of means, quats and scales from those of (mx, my, a, b, c, depth).
 
-    ``g2d`` has columns (mx, my, a, b, c, -, depth) as produced by ``reduce_entry_grads``.
+    ``g2d`` has columns (mx, my, a, b, c, -, depth) as produced by ``scatter_ranks``.
     Recomputes the forward per Gaussian, then applies the chain rule by hand.
     """
     n = means.shape[0]
@@ -550,11 +551,16 @@ def rasterize_bwd(
     g_depth,
     g_alpha,
     grad_rows,
+    direct,
+    by_rank,
 ):  # pragma: no cover - compiled
     """Gradient rows (mx, my, a, b, c, opacity, depth, colours...) for the entries the
     forward processed: entry ``offsets[t] + i`` of tile t (i < used[t]) has row
     ``row_start[t] + i`` of the returned [row_start[-1], 7 + C] array, a view of the
-    flat buffer ``grad_rows`` (at least that long).
+    flat buffer ``grad_rows`` (at least that long). With ``direct`` (one thread only:
+    tiles then run in order) each row is added to ``by_rank`` [ranks, 7 + C] of its rank
+    instead, in the order ``sum_entry_rows`` would add it: the same bits, without
+    writing and re-reading the rows.
 
     Replays the forward's contribution stream entry by entry, back to front (within an
     entry in the forward's pixel order), so neither the boxes, the 1/255 test nor exp are
@@ -587,6 +593,7 @@ def rasterize_bwd(
         gz_pix = np.zeros(TILE_PIX)
         ga_pix = np.zeros(TILE_PIX)
         gcol = np.zeros(C)
+        vals = np.empty(N_GEOM + C)
         for py in range(y0, y1):
             r = py - y0
             for px in range(x0, x1):
@@ -669,32 +676,34 @@ def rasterize_bwd(
                     m_xx += pdx * dx
                     m_xy += pdx * dy
                     m_yy += pdy * dy
-            row = r0 + e
             # d power / d(mx, my, a, b, c) = (a dx + b dy, b dx + c dy, -dx²/2, -dx dy, -dy²/2)
-            grads[row, 0] = ca * m_x + cb * m_y
-            grads[row, 1] = cb * m_x + cc * m_y
-            grads[row, 2] = -0.5 * m_xx
-            grads[row, 3] = -m_xy
-            grads[row, 4] = -0.5 * m_yy
-            grads[row, 5] = d_o
-            grads[row, 6] = d_z
+            vals[0] = ca * m_x + cb * m_y
+            vals[1] = cb * m_x + cc * m_y
+            vals[2] = -0.5 * m_xx
+            vals[3] = -m_xy
+            vals[4] = -0.5 * m_yy
+            vals[5] = d_o
+            vals[6] = d_z
             if rgb3:
                 gcol[0] = gc0
                 gcol[1] = gc1
                 gcol[2] = gc2
             for k in range(C):
-                grads[row, N_GEOM + k] = gcol[k]
+                vals[N_GEOM + k] = gcol[k]
+            if direct:
+                for j in range(N_GEOM + C):
+                    by_rank[g, j] += vals[j]
+            else:
+                for j in range(N_GEOM + C):
+                    grads[r0 + e, j] = vals[j]
     return grads
 
 
 @nb.njit(cache=True)
-def reduce_entry_grads(grads, row_start, offsets, entries, order, n_gaussians):  # pragma: no cover
-    """Sum the per-entry gradient rows into per-Gaussian rows [n_gaussians, 7 + C] of the
-    original (unsorted) Gaussians, in a fixed order; rank r is Gaussian ``order[r]``.
-    Summed in rank space first (a tile's ranks increase, so reads and writes go forward),
-    then scattered once."""
+def sum_entry_rows(grads, row_start, offsets, entries, by_rank):  # pragma: no cover
+    """Add the per-entry gradient rows to ``by_rank`` [ranks, 7 + C] in a fixed order
+    (tiles in order; a tile's ranks increase, so reads and writes go forward)."""
     n_col = grads.shape[1]
-    by_rank = np.zeros((order.shape[0], n_col))
     for t in range(offsets.shape[0] - 1):
         e0 = offsets[t]
         for i in range(row_start[t + 1] - row_start[t]):
@@ -702,6 +711,13 @@ def reduce_entry_grads(grads, row_start, offsets, entries, order, n_gaussians): 
             row = row_start[t] + i
             for j in range(n_col):
                 by_rank[r, j] += grads[row, j]
+
+
+@nb.njit(cache=True)
+def scatter_ranks(by_rank, order, n_gaussians):  # pragma: no cover - compiled
+    """Per-Gaussian rows [n_gaussians, 7 + C] of the original (unsorted) Gaussians; rank r
+    is Gaussian ``order[r]``; invisible Gaussians get zeros."""
+    n_col = by_rank.shape[1]
     out = np.zeros((n_gaussians, n_col))
     for r in range(order.shape[0]):
         g = order[r]

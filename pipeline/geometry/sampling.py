@@ -35,6 +35,9 @@ def farthest_point_sampling(
 ) -> np.ndarray:
     """Indices (int64, shape ``[min(n, V)]``, all distinct) of ``n`` farthest-point samples.
 
+    The first sample is the point farthest from a seeded random point; each next one is
+    the point farthest from those chosen (greedy FPS).
+
     If the point set has fewer than ``n`` points, all of them are returned (in sampling
     order) and a warning is logged. Duplicate points are never picked twice.
     """
@@ -49,7 +52,12 @@ def farthest_point_sampling(
         n = V
     rng = np.random.default_rng(seed)
     out = np.empty(n, dtype=np.int64)
-    cur = int(rng.integers(V))
+    # start at the point farthest from a seeded random one (an extremity of the shape)
+    # rather than at the random point itself: with few samples a random interior start
+    # puts a node in an arbitrary spot mid-shape (on the twist bar with 3 nodes that turns
+    # one side of the mid-section more than the other; see the candy-wrapper tests)
+    probe = pts[int(rng.integers(V))]
+    cur = int(np.argmax(((pts - probe) ** 2).sum(axis=1)))
     min_d2 = np.full(V, np.inf)
     for i in range(n):
         out[i] = cur

@@ -342,10 +342,10 @@ def test_candy_wrapper_with_few_geodesic_nodes():
     """3-8 farthest-point nodes (geodesic graph), node transforms from the known motion.
 
     DQS and hybrid (η = 1) keep every mid-section vertex at its distance from the twist axis
-    (the section's size, to 1e-6) and its area within 15 % (the area also changes because
-    ring vertices with different node weights turn by different angles, which distorts the
-    section's outline without shrinking it); LBS shrinks the section, by over 20 % on
-    average."""
+    (the section's size, to 1e-6) and the section's area within 10 % (the area can still
+    change because ring vertices with different node weights turn by different angles,
+    which distorts the outline without shrinking it); LBS shrinks the section, by over
+    20 % on average."""
     scene, v, ring = _twist_setup()
     mesh = scene.rest_mesh
     rest = _xz_area(v[ring])
@@ -361,7 +361,7 @@ def test_candy_wrapper_with_few_geodesic_nodes():
             out["hybrid"] = skin(v, graph, tf.with_eta(1.0), "hybrid").verts[ring]
             for m in ("dqs", "hybrid"):
                 assert _axis_moment(out[m]) / rest_moment == pytest.approx(1.0, abs=1e-6)
-                assert abs(_xz_area(out[m]) / rest - 1) < 0.15, (seed, n, m)
+                assert abs(_xz_area(out[m]) / rest - 1) < 0.1, (seed, n, m)
             lbs_ratios.append(_axis_moment(out["lbs"]) / rest_moment)
     print("lbs section-size ratios", np.round(lbs_ratios, 3), "mean", np.mean(lbs_ratios))
     assert np.mean(lbs_ratios) < 0.8

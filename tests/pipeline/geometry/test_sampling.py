@@ -52,6 +52,17 @@ def test_fps_covers_the_surface_evenly():
     assert 0.1 < r < 0.25
 
 
+def test_fps_starts_at_the_point_farthest_from_the_seeded_probe():
+    bar = trimesh.creation.box(extents=(0.3, 1.0, 0.15))
+    v = np.asarray(trimesh.remesh.subdivide_to_size(bar.vertices, bar.faces, 0.03)[0])
+    for seed in range(8):
+        probe = int(np.random.default_rng(seed).integers(len(v)))
+        got = farthest_point_sampling(v, 3, seed=seed)
+        d = ((v - v[probe]) ** 2).sum(1)
+        assert d[got[0]] == d.max()
+        assert abs(v[got[0], 1]) == pytest.approx(0.5)  # an end of the bar
+
+
 def test_fps_clamps_to_the_point_count_with_a_warning(caplog):
     pts = np.random.default_rng(0).normal(size=(7, 3))
     with caplog.at_level(logging.WARNING):

@@ -35,6 +35,11 @@ job folder (DIR):
   coarse/                  mesh.npz, mesh.ply, metrics.json
   refine/                  mesh.npz, mesh.ply, surface_gaussians.npz, reference.png,
                            metrics.json (ref_psnr, ref_mask_iou)
+  dynamic/                 result.npz (per-frame vertices, rotations, Gaussians),
+                           graph.npz (deformation graph), net.pt, metrics.json,
+                           ref_render/frame_NNNN.png (reference view, every frame)
+  export/                  result.usdc, result.usdz, result.glb, preview.mp4,
+                           poster.png, result_thumbnail.png, metrics.json
 
 settings (--set section.key=value, values parsed as JSON when they parse), e.g.:
   --set preprocess.n_frames=8 --set preprocess.resolution=128

@@ -246,6 +246,13 @@ def _check_stage(stage: str) -> StageSpec:
     return spec
 
 
+def _user_files(stage: str, config: PipelineConfig) -> dict[str, Path]:
+    """Files outside the job folder that a stage reads, by input-hash key."""
+    if stage == "coarse" and config.coarse.method == "provided" and config.coarse.mesh_path:
+        return {"coarse.mesh_path": Path(config.coarse.mesh_path).expanduser()}
+    return {}
+
+
 def _gather_inputs(
     job_dir: Path, spec: StageSpec, config: PipelineConfig
 ) -> tuple[Any, dict[str, str]]:
@@ -254,6 +261,10 @@ def _gather_inputs(
     if spec.needs_input:
         values[INPUT_FIELD] = job_input_path(job_dir)
         hashes["input"] = _input_hash(job_dir)
+    for key, path in _user_files(spec.name, config).items():
+        # a file the settings only name by path: its contents are an input too, so that
+        # replacing the file (same path) re-runs the stage
+        hashes[key] = sha256_file(path) if path.is_file() else "missing"
     for dep in spec.depends:
         dep_dir = job_dir / dep
         manifest = read_manifest(dep_dir)

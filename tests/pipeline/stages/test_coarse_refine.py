@@ -129,6 +129,30 @@ def test_provided_mesh_is_normalised_and_oriented(tmp_path, done_job, ext):
     assert out.metrics["method"] == "provided"
 
 
+def test_replacing_the_provided_mesh_file_reruns_coarse(tmp_path, done_job):
+    """The mesh file's contents are a coarse input: same path, new contents -> re-run."""
+    import shutil
+
+    from pipeline.runner import run_stage
+
+    src, _ = done_job
+    job = tmp_path / "job"
+    shutil.copytree(src, job)
+    path = tmp_path / "user.ply"
+    trimesh.creation.box(extents=(1.0, 1.0, 1.0)).export(path)
+    cfg = preset().with_overrides([*SMALL, "coarse.method=provided", f"coarse.mesh_path={path}"])
+    run_stage(job, "coarse", cfg)
+    first = (job / "coarse" / "manifest.json").read_bytes()
+    run_stage(job, "coarse", cfg)  # unchanged: skipped, manifest untouched
+    assert (job / "coarse" / "manifest.json").read_bytes() == first
+    trimesh.creation.box(extents=(2.0, 1.0, 1.0)).export(path)
+    run_stage(job, "coarse", cfg)
+    assert (job / "coarse" / "manifest.json").read_bytes() != first
+    v = coarse.load(job / "coarse").mesh.verts.numpy()
+    extent = v.max(0) - v.min(0)
+    assert extent[0] == pytest.approx(2 * extent[1], rel=1e-4)  # the new box
+
+
 def _ctx(tmp_path):
     from pipeline.stages.context import StageContext
 

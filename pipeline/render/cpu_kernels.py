@@ -36,6 +36,38 @@ import math
 
 import numba as nb
 import numpy as np
+from llvmlite import binding as llvm_binding
+from llvmlite import ir as llir
+from numba.core import cgutils
+from numba.core import types as nbtypes
+from numba.extending import intrinsic
+
+# llvm.prefetch is overloaded on the pointer type: opaque pointers from LLVM 15 on
+_PREFETCH = "llvm.prefetch.p0" if llvm_binding.llvm_version_info >= (15,) else "llvm.prefetch.p0i8"
+
+
+@intrinsic
+def prefetch_row(typingctx, arr, idx):  # pragma: no cover - compiled
+    """A prefetch hint (read, keep in all cache levels) for row ``idx`` of an array: the
+    rasterisers ask for the next tile entry's rows while they work on the current one,
+    whose pixels take far longer than the cache miss (~10-15 % of both kernels)."""
+
+    def codegen(context, builder, sig, args):
+        aryty = sig.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        stride = cgutils.unpack_tuple(builder, ary.strides, aryty.ndim)[0]
+        base = builder.ptrtoint(ary.data, llir.IntType(64))
+        ptr = builder.inttoptr(
+            builder.add(base, builder.mul(args[1], stride)), llir.IntType(8).as_pointer()
+        )
+        i32 = llir.IntType(32)
+        fnty = llir.FunctionType(llir.VoidType(), [ptr.type, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, _PREFETCH)
+        builder.call(fn, [ptr, llir.Constant(i32, 0), llir.Constant(i32, 3), llir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return nbtypes.none(arr, nbtypes.int64), codegen
+
 
 TILE = 16
 TILE_PIX = TILE * TILE
@@ -453,6 +485,11 @@ def rasterize_fwd(
         for e in range(e0, e1):
             if record:
                 e_begin[e] = cur
+            if e + 1 < e1:  # the next entry's rows are a cache miss away: ask early
+                gn = np.int64(entries[e + 1])
+                prefetch_row(params, gn)
+                prefetch_row(colors, gn)
+                prefetch_row(boxes, gn)
             g = entries[e]
             mx = params[g, 0]
             my = params[g, 1]
@@ -610,6 +647,12 @@ def rasterize_bwd(
                 gz_pix[li] = g_depth[py, px]
                 ga_pix[li] = g_alpha[py, px]
         for e in range(e0 + n_used - 1, e0 - 1, -1):
+            if e > e0:  # prefetch the next (earlier) entry's rows
+                gn = np.int64(entries[e - 1])
+                prefetch_row(params, gn)
+                prefetch_row(colors, gn)
+                if direct:
+                    prefetch_row(by_rank, gn)
             g = entries[e]
             mx = params[g, 0]
             my = params[g, 1]

@@ -138,7 +138,6 @@ class _RenderCPU(torch.autograd.Function):
             tiles_x,
             ALPHA_MAX,
             T_MIN,
-            colors.dtype == torch.float32,
             record,
             stream_start,
             *stream,

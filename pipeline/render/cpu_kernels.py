@@ -4,9 +4,8 @@ Imported lazily by ``pipeline.render.cpu`` (importing numba costs ~0.5 s). Every
 compiled once and cached on disk (``cache=True``; ``NUMBA_CACHE_DIR`` moves the cache).
 All arithmetic is float64 whatever the caller's dtype: the keep/skip decisions (power
 threshold, boxes, depth order) are then the reference's up to ~1e-15, so both backends
-composite the same (Gaussian, pixel) pairs. One exception: for float32 callers the
-forward evaluates exp(power) in float32 (``exp32``; relative error ~6e-8, the resolution
-of the float32 result, ~10% of the forward's time).
+composite the same (Gaussian, pixel) pairs. ``exp`` is a vectorisable polynomial
+(``exp_nonpos``, relative error <= 2e-14), not libm's.
 
 Data layout:
 - ``cam`` float64 [16]: R (9, row-major), t (3), fx, fy, cx, cy;
@@ -424,6 +423,33 @@ def stream_capacity(boxes, offsets, entries, tiles_x):  # pragma: no cover - com
     return np.cumsum(cap)
 
 
+@nb.njit(cache=True, inline="always")
+def exp_nonpos(x):  # pragma: no cover - compiled
+    """exp(x) for -16 <= x <= 0 in plain arithmetic, so that a loop of it vectorises (a
+    libm call per pixel, and the register spills around it, cost ~15 % of the forward):
+    exp(x / 64) by its degree-11 Taylor polynomial, squared six times. Relative error
+    <= 2e-14 on [-16, 0] (tested against math.exp)."""
+    r = x * 0.015625
+    p = 1.0 / 39916800.0
+    p = p * r + 1.0 / 3628800.0
+    p = p * r + 1.0 / 362880.0
+    p = p * r + 1.0 / 40320.0
+    p = p * r + 1.0 / 5040.0
+    p = p * r + 1.0 / 720.0
+    p = p * r + 1.0 / 120.0
+    p = p * r + 1.0 / 24.0
+    p = p * r + 1.0 / 6.0
+    p = p * r + 0.5
+    p = p * r + 1.0
+    p = p * r + 1.0
+    p = p * p  # six squarings, unrolled (a loop here stops the vectorisation)
+    p = p * p
+    p = p * p
+    p = p * p
+    p = p * p
+    return p * p
+
+
 @nb.njit(cache=True, parallel=True)
 def rasterize_fwd(
     params,
@@ -437,7 +463,6 @@ def rasterize_fwd(
     tiles_x,
     alpha_max,
     t_min,
-    exp32,
     record,
     stream_start,
     s_pix,
@@ -454,8 +479,9 @@ def rasterize_fwd(
     entry e's contributions at ``[e_begin[e], e_end[e])``. The stream arrays are sized by
     the bound of ``stream_capacity``; pages never written are never touched (allocate
     them with ``np.empty``), so they cost memory per contribution, not per bound.
-    ``exp32`` evaluates exp(power) in float32 (for float32 callers), the rest stays
-    float64."""
+    Per (entry, row) the powers and ``exp`` of all 16 columns of the tile row are computed
+    first (a fixed trip count LLVM vectorises; columns outside the box or done are
+    ignored), then the row's live pixels are composited."""
     C = colors.shape[1]
     rgb3 = C == 3
     out_rgb = np.empty((height, width, C))
@@ -481,6 +507,8 @@ def rasterize_fwd(
         e1 = offsets[t + 1]
         last = np.full(TILE_PIX, e1 - e0, np.int32)
         n_left = (x1 - x0) * (y1 - y0)
+        buf_p = np.empty(TILE)
+        buf_e = np.empty(TILE)
         cur = stream_start[t] if record else 0
         for e in range(e0, e1):
             if record:
@@ -514,18 +542,21 @@ def rasterize_fwd(
                 dy = py + 0.5 - my
                 base = r * TILE - x0
                 live = row_live[r]
+                # the whole tile row at once (fixed trip count: vectorised, no calls); the
+                # power expression is the reference's, so the keep/skip test below is too
+                for j in range(TILE):
+                    dxj = (x0 + j) + 0.5 - mx
+                    pw = -0.5 * (ca * dxj * dxj + cc * dy * dy) - cb * dxj * dy
+                    buf_p[j] = pw
+                    buf_e[j] = exp_nonpos(max(pw, -16.0))
                 for px in range(bx0, bx1):
                     li = base + px
                     if not (live >> (px - x0)) & 1:
                         continue
-                    dx = px + 0.5 - mx
-                    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+                    power = buf_p[px - x0]
                     if power < pmin:
                         continue
-                    if exp32:  # float32 callers: exp to float32 precision (~10% faster)
-                        ex = np.float64(math.exp(np.float32(power)))
-                    else:
-                        ex = math.exp(power)
+                    ex = buf_e[px - x0]
                     alpha = min(alpha_max, opa * ex)
                     tr = trans[li]
                     t_next = tr * (1.0 - alpha)

@@ -144,3 +144,18 @@ def test_cpu_matches_reference_at_larger_sizes(seed):
     for a, b in zip(cpu_grads, ref_grads):
         assert _rel(a, b) <= 1e-4
     assert np.isfinite(cpu.rgb.detach().numpy()).all()
+
+
+def test_exp_polynomial_matches_math_exp():
+    from pipeline.render import cpu_kernels as k
+
+    @numba.njit
+    def many(x):
+        out = np.empty_like(x)
+        for i in range(x.shape[0]):
+            out[i] = k.exp_nonpos(x[i])
+        return out
+
+    x = np.concatenate([np.linspace(-16.0, 0.0, 100_001), [-1e-300, -5.545177444479562]])
+    rel = np.abs(many(x) - np.exp(x)) / np.exp(x)
+    assert rel.max() <= 2e-14

@@ -684,6 +684,11 @@ def rasterize_bwd(
                 prefetch_row(colors, gn)
                 if direct:
                     prefetch_row(by_rank, gn)
+                # its stream segment lies just before this one's: the replay walks the
+                # stream backwards entry by entry, which the hardware prefetcher misses
+                for s in range(e_begin[e - 1], e_end[e - 1], 8):
+                    prefetch_row(s_ex, s)
+                prefetch_row(s_pix, e_begin[e - 1])
             g = entries[e]
             mx = params[g, 0]
             my = params[g, 1]

@@ -20,7 +20,9 @@ Data layout:
 Rasterisation walks each tile Gaussian by Gaussian, visiting only the pixels of the
 Gaussian's box inside the tile. Pixels carry a transmittance, rows a bit mask of their
 live pixels and a count of them (rows without any are skipped), and a tile stops when all
-its pixels are done. The forward records every composited (entry, pixel) with its
+its pixels are done. Per (Gaussian, row) the 16 columns' powers and exp are evaluated at
+once (vectorised), and only the pixels that are live, inside the box and above the 1/255
+threshold are then visited (bit tricks, no per-pixel branches). The forward records every composited (entry, pixel) with its
 exp(power) (a "contribution stream"); the backward replays that stream entry by entry,
 back to front, recovering T_i = T_{i+1} / (1 - alpha_i) from the final transmittance,
 without evaluating boxes, thresholds or exp again. Gradients go into one row per processed
@@ -423,6 +425,19 @@ def stream_capacity(boxes, offsets, entries, tiles_x):  # pragma: no cover - com
     return np.cumsum(cap)
 
 
+@intrinsic
+def lowest_bit(typingctx, x):  # pragma: no cover - compiled
+    """Index of the lowest set bit of a non-zero int64 (count trailing zeros)."""
+
+    def codegen(context, builder, sig, args):
+        i64 = llir.IntType(64)
+        fnty = llir.FunctionType(i64, [i64, llir.IntType(1)])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.cttz.i64")
+        return builder.call(fn, [args[0], llir.Constant(llir.IntType(1), 1)])
+
+    return nbtypes.int64(nbtypes.int64), codegen
+
+
 @nb.njit(cache=True, inline="always")
 def exp_nonpos(x):  # pragma: no cover - compiled
     """exp(x) for -16 <= x <= 0 in plain arithmetic, so that a loop of it vectorises (a
@@ -480,8 +495,9 @@ def rasterize_fwd(
     the bound of ``stream_capacity``; pages never written are never touched (allocate
     them with ``np.empty``), so they cost memory per contribution, not per bound.
     Per (entry, row) the powers and ``exp`` of all 16 columns of the tile row are computed
-    first (a fixed trip count LLVM vectorises; columns outside the box or done are
-    ignored), then the row's live pixels are composited."""
+    first (a fixed trip count LLVM vectorises) with a bit mask of the columns at or above
+    the threshold; the set bits of (live & above & inside the box) are then composited
+    lowest first by trailing-zero count, so no per-pixel branch guesses wrong."""
     C = colors.shape[1]
     rgb3 = C == 3
     out_rgb = np.empty((height, width, C))
@@ -507,7 +523,6 @@ def rasterize_fwd(
         e1 = offsets[t + 1]
         last = np.full(TILE_PIX, e1 - e0, np.int32)
         n_left = (x1 - x0) * (y1 - y0)
-        buf_p = np.empty(TILE)
         buf_e = np.empty(TILE)
         cur = stream_start[t] if record else 0
         for e in range(e0, e1):
@@ -541,28 +556,27 @@ def rasterize_fwd(
                     continue
                 dy = py + 0.5 - my
                 base = r * TILE - x0
-                live = row_live[r]
                 # the whole tile row at once (fixed trip count: vectorised, no calls); the
                 # power expression is the reference's, so the keep/skip test below is too
+                keep = np.int64(0)
                 for j in range(TILE):
                     dxj = (x0 + j) + 0.5 - mx
                     pw = -0.5 * (ca * dxj * dxj + cc * dy * dy) - cb * dxj * dy
-                    buf_p[j] = pw
                     buf_e[j] = exp_nonpos(max(pw, -16.0))
-                for px in range(bx0, bx1):
+                    keep |= np.int64(pw >= pmin) << j
+                # the row's live pixels inside the box above the threshold, lowest first
+                todo = row_live[r] & keep & (((np.int64(1) << (bx1 - bx0)) - 1) << (bx0 - x0))
+                while todo:
+                    j = lowest_bit(todo)
+                    todo &= todo - 1
+                    px = x0 + j
                     li = base + px
-                    if not (live >> (px - x0)) & 1:
-                        continue
-                    power = buf_p[px - x0]
-                    if power < pmin:
-                        continue
-                    ex = buf_e[px - x0]
+                    ex = buf_e[j]
                     alpha = min(alpha_max, opa * ex)
                     tr = trans[li]
                     t_next = tr * (1.0 - alpha)
                     if t_next < t_min:
-                        live &= ~(np.int64(1) << (px - x0))
-                        row_live[r] = live
+                        row_live[r] &= ~(np.int64(1) << j)
                         last[li] = e - e0
                         n_left -= 1
                         row_left[r] -= 1

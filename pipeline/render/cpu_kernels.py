@@ -22,13 +22,13 @@ Gaussian's box inside the tile. Pixels carry a transmittance, rows a bit mask of
 live pixels and a count of them (rows without any are skipped), and a tile stops when all
 its pixels are done. Per (Gaussian, row) the 16 columns' powers and exp are evaluated at
 once (vectorised), and only the pixels that are live, inside the box and above the 1/255
-threshold are then visited (bit tricks, no per-pixel branches). The forward records every composited (entry, pixel) with its
-exp(power) (a "contribution stream"); the backward replays that stream entry by entry,
-back to front, recovering T_i = T_{i+1} / (1 - alpha_i) from the final transmittance,
-without evaluating boxes, thresholds or exp again. Gradients go into one row per processed
-tile entry (no write races), summed per Gaussian by ``sum_entry_rows`` (or added in place
-when one thread runs the tiles in order): results do not
-depend on the thread count.
+threshold are then visited (bit tricks, no per-pixel branches). The forward records every
+composited (entry, pixel) with its exp(power) (a "contribution stream"); the backward
+replays that stream entry by entry, back to front, recovering T_i = T_{i+1} / (1 - alpha_i)
+from the final transmittance, without evaluating boxes, thresholds or exp again. Gradients
+go into one row per processed tile entry (no write races), summed per Gaussian by
+``sum_entry_rows`` (or added in place when one thread runs the tiles in order): results do
+not depend on the thread count.
 """
 
 from __future__ import annotations

@@ -76,6 +76,71 @@ TILE_SHIFT = 4  # log2(TILE): a tile pixel index is row << TILE_SHIFT | column
 N_GEOM = 7  # per-entry gradient columns before the colours: mx, my, a, b, c, opacity, depth
 
 
+@nb.njit(cache=True, inline="always")
+def _fov_limits(cam, width, height):  # pragma: no cover - compiled
+    """Bounds on x/z and y/z (1.3x the half field of view) for the Jacobian's clamp."""
+    fx, fy, cx, cy = cam[12], cam[13], cam[14], cam[15]
+    lxp = (width - cx) / fx + 0.3 * (0.5 * width / fx)
+    lxn = cx / fx + 0.3 * (0.5 * width / fx)
+    lyp = (height - cy) / fy + 0.3 * (0.5 * height / fy)
+    lyn = cy / fy + 0.3 * (0.5 * height / fy)
+    return lxp, lxn, lyp, lyn
+
+
+@nb.njit(cache=True, inline="always")
+def _to_camera(cam, means, i):  # pragma: no cover - compiled
+    m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
+    x = cam[0] * m0 + cam[1] * m1 + cam[2] * m2 + cam[9]
+    y = cam[3] * m0 + cam[4] * m1 + cam[5] * m2 + cam[10]
+    z = cam[6] * m0 + cam[7] * m1 + cam[8] * m2 + cam[11]
+    return x, y, z
+
+
+@nb.njit(cache=True, inline="always")
+def _jacobian_times_view(cam, x, rz, y, lxp, lxn, lyp, lyn):  # pragma: no cover - compiled
+    """(x/z, y/z) clamped, then T = J R (2x3, row-major): the projection's Jacobian at the
+    clamped point times the view rotation."""
+    fx, fy = cam[12], cam[13]
+    xr = min(max(x * rz, -lxn), lxp)
+    yr = min(max(y * rz, -lyn), lyp)
+    j00 = fx * rz
+    j02 = -fx * xr * rz
+    j11 = fy * rz
+    j12 = -fy * yr * rz
+    t00 = j00 * cam[0] + j02 * cam[6]
+    t01 = j00 * cam[1] + j02 * cam[7]
+    t02 = j00 * cam[2] + j02 * cam[8]
+    t10 = j11 * cam[3] + j12 * cam[6]
+    t11 = j11 * cam[4] + j12 * cam[7]
+    t12 = j11 * cam[5] + j12 * cam[8]
+    return xr, yr, t00, t01, t02, t10, t11, t12
+
+
+@nb.njit(cache=True, inline="always")
+def _conic(t00, t01, t02, t10, t11, t12, q, s0, s1, s2, eps2d):  # pragma: no cover - compiled
+    """B = T Rq and A = B diag(s) (2x3, row-major; ``q`` is ``_quat_matrix``'s 9-tuple),
+    then the conic (a, b, c) of Σ₂ = A Aᵀ + eps2d I. Returns B (6), A (6), a, b, c flat:
+    nested tuples trip numba's parfor analysis."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = q
+    b00 = t00 * r00 + t01 * r10 + t02 * r20
+    b01 = t00 * r01 + t01 * r11 + t02 * r21
+    b02 = t00 * r02 + t01 * r12 + t02 * r22
+    b10 = t10 * r00 + t11 * r10 + t12 * r20
+    b11 = t10 * r01 + t11 * r11 + t12 * r21
+    b12 = t10 * r02 + t11 * r12 + t12 * r22
+    a00, a01, a02 = b00 * s0, b01 * s1, b02 * s2
+    a10, a11, a12 = b10 * s0, b11 * s1, b12 * s2
+    s00 = a00 * a00 + a01 * a01 + a02 * a02 + eps2d
+    s01 = a00 * a10 + a01 * a11 + a02 * a12
+    s11 = a10 * a10 + a11 * a11 + a12 * a12 + eps2d
+    det = s00 * s11 - s01 * s01
+    return (
+        b00, b01, b02, b10, b11, b12,
+        a00, a01, a02, a10, a11, a12,
+        s11 / det, -s01 / det, s00 / det,
+    )  # fmt: skip
+
+
 @nb.njit(cache=True, parallel=True)
 def project_fwd(means, quats, scales, opacities, cam, width, height, near, eps2d):
     """Screen-space parameters, boxes and a visibility flag per Gaussian (float64)."""
@@ -84,16 +149,10 @@ def project_fwd(means, quats, scales, opacities, cam, width, height, near, eps2d
     boxes = np.zeros((n, 4), np.int32)
     visible = np.zeros(n, np.bool_)
     fx, fy, cx, cy = cam[12], cam[13], cam[14], cam[15]
-    lxp = (width - cx) / fx + 0.3 * (0.5 * width / fx)
-    lxn = cx / fx + 0.3 * (0.5 * width / fx)
-    lyp = (height - cy) / fy + 0.3 * (0.5 * height / fy)
-    lyn = cy / fy + 0.3 * (0.5 * height / fy)
+    lxp, lxn, lyp, lyn = _fov_limits(cam, width, height)
     lim = float(max(width, height) + 2)
     for i in nb.prange(n):
-        m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
-        x = cam[0] * m0 + cam[1] * m1 + cam[2] * m2 + cam[9]
-        y = cam[3] * m0 + cam[4] * m1 + cam[5] * m2 + cam[10]
-        z = cam[6] * m0 + cam[7] * m1 + cam[8] * m2 + cam[11]
+        x, y, z = _to_camera(cam, means, i)
         params[i, 7] = z
         opa = opacities[i]
         params[i, 5] = opa
@@ -103,35 +162,10 @@ def project_fwd(means, quats, scales, opacities, cam, width, height, near, eps2d
         rz = 1.0 / z
         u = fx * x * rz + cx
         v = fy * y * rz + cy
-        xr = min(max(x * rz, -lxn), lxp)
-        yr = min(max(y * rz, -lyn), lyp)
-        j00 = fx * rz
-        j02 = -fx * xr * rz
-        j11 = fy * rz
-        j12 = -fy * yr * rz
-        # T = J R (2x3)
-        t00 = j00 * cam[0] + j02 * cam[6]
-        t01 = j00 * cam[1] + j02 * cam[7]
-        t02 = j00 * cam[2] + j02 * cam[8]
-        t10 = j11 * cam[3] + j12 * cam[6]
-        t11 = j11 * cam[4] + j12 * cam[7]
-        t12 = j11 * cam[5] + j12 * cam[8]
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _quat_matrix(quats, i)
+        _, _, t00, t01, t02, t10, t11, t12 = _jacobian_times_view(cam, x, rz, y, lxp, lxn, lyp, lyn)
         s0, s1, s2 = scales[i, 0], scales[i, 1], scales[i, 2]
-        # A = T Rq S (2x3)
-        a00 = (t00 * r00 + t01 * r10 + t02 * r20) * s0
-        a01 = (t00 * r01 + t01 * r11 + t02 * r21) * s1
-        a02 = (t00 * r02 + t01 * r12 + t02 * r22) * s2
-        a10 = (t10 * r00 + t11 * r10 + t12 * r20) * s0
-        a11 = (t10 * r01 + t11 * r11 + t12 * r21) * s1
-        a12 = (t10 * r02 + t11 * r12 + t12 * r22) * s2
-        s00 = a00 * a00 + a01 * a01 + a02 * a02 + eps2d
-        s01 = a00 * a10 + a01 * a11 + a02 * a12
-        s11 = a10 * a10 + a11 * a11 + a12 * a12 + eps2d
-        det = s00 * s11 - s01 * s01
-        ca = s11 / det
-        cb = -s01 / det
-        cc = s00 / det
+        cov = _conic(t00, t01, t02, t10, t11, t12, _quat_matrix(quats, i), s0, s1, s2, eps2d)
+        ca, cb, cc = cov[12], cov[13], cov[14]
         params[i, 0] = u
         params[i, 1] = v
         params[i, 2] = ca
@@ -185,54 +219,30 @@ def project_bwd(means, quats, scales, cam, width, height, eps2d, visible, g2d):
     g_means = np.zeros((n, 3))
     g_quats = np.zeros((n, 4))
     g_scales = np.zeros((n, 3))
-    fx, fy, cx, cy = cam[12], cam[13], cam[14], cam[15]
-    lxp = (width - cx) / fx + 0.3 * (0.5 * width / fx)
-    lxn = cx / fx + 0.3 * (0.5 * width / fx)
-    lyp = (height - cy) / fy + 0.3 * (0.5 * height / fy)
-    lyn = cy / fy + 0.3 * (0.5 * height / fy)
+    fx, fy = cam[12], cam[13]
+    lxp, lxn, lyp, lyn = _fov_limits(cam, width, height)
     for i in nb.prange(n):
         if not visible[i]:
             continue
-        m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
-        x = cam[0] * m0 + cam[1] * m1 + cam[2] * m2 + cam[9]
-        y = cam[3] * m0 + cam[4] * m1 + cam[5] * m2 + cam[10]
-        z = cam[6] * m0 + cam[7] * m1 + cam[8] * m2 + cam[11]
+        x, y, z = _to_camera(cam, means, i)
         rz = 1.0 / z
         xs = x * rz
         ys = y * rz
         in_x = 1.0 if (-lxn <= xs <= lxp) else 0.0
         in_y = 1.0 if (-lyn <= ys <= lyp) else 0.0
-        xr = min(max(xs, -lxn), lxp)
-        yr = min(max(ys, -lyn), lyp)
-        j00 = fx * rz
-        j02 = -fx * xr * rz
-        j11 = fy * rz
-        j12 = -fy * yr * rz
-        t00 = j00 * cam[0] + j02 * cam[6]
-        t01 = j00 * cam[1] + j02 * cam[7]
-        t02 = j00 * cam[2] + j02 * cam[8]
-        t10 = j11 * cam[3] + j12 * cam[6]
-        t11 = j11 * cam[4] + j12 * cam[7]
-        t12 = j11 * cam[5] + j12 * cam[8]
+        xr, yr, t00, t01, t02, t10, t11, t12 = _jacobian_times_view(
+            cam, x, rz, y, lxp, lxn, lyp, lyn
+        )
         qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
         qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         w, qx_, qy_, qz_ = qw / qn, qx / qn, qy / qn, qz / qn
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _quat_matrix(quats, i)
+        q = _quat_matrix(quats, i)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = q
         s0, s1, s2 = scales[i, 0], scales[i, 1], scales[i, 2]
         # B = T Rq (2x3), A = B S
-        b00 = t00 * r00 + t01 * r10 + t02 * r20
-        b01 = t00 * r01 + t01 * r11 + t02 * r21
-        b02 = t00 * r02 + t01 * r12 + t02 * r22
-        b10 = t10 * r00 + t11 * r10 + t12 * r20
-        b11 = t10 * r01 + t11 * r11 + t12 * r21
-        b12 = t10 * r02 + t11 * r12 + t12 * r22
-        a00, a01, a02 = b00 * s0, b01 * s1, b02 * s2
-        a10, a11, a12 = b10 * s0, b11 * s1, b12 * s2
-        s00 = a00 * a00 + a01 * a01 + a02 * a02 + eps2d
-        s01 = a00 * a10 + a01 * a11 + a02 * a12
-        s11 = a10 * a10 + a11 * a11 + a12 * a12 + eps2d
-        det = s00 * s11 - s01 * s01
-        ca, cb, cc = s11 / det, -s01 / det, s00 / det
+        b00, b01, b02, b10, b11, b12, a00, a01, a02, a10, a11, a12, ca, cb, cc = _conic(
+            t00, t01, t02, t10, t11, t12, q, s0, s1, s2, eps2d
+        )
         g_u, g_v = g2d[i, 0], g2d[i, 1]
         g_ca, g_cb, g_cc = g2d[i, 2], g2d[i, 3], g2d[i, 4]
         g_zd = g2d[i, 6]

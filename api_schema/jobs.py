@@ -7,8 +7,10 @@ a job is never part of a public model.
 
 from __future__ import annotations
 
+import mimetypes
 from datetime import datetime
 from enum import Enum
+from pathlib import PurePath
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -87,6 +89,23 @@ class InputInfo(BaseModel):
     height: int
     fps: float | None = None
     codec: str | None = None
+
+
+_MEDIA_TYPES = {
+    ".usdc": "application/octet-stream",
+    ".usda": "text/plain",
+    ".usdz": "model/vnd.usdz+zip",
+    ".glb": "model/gltf-binary",
+    ".mp4": "video/mp4",
+    ".json": "application/json",
+    ".png": "image/png",
+}
+
+
+def artifact_media_type(name: str | PurePath) -> str:
+    """The media type an artifact is listed (worker) and served (service) with."""
+    ext = PurePath(str(name)).suffix.lower()
+    return _MEDIA_TYPES.get(ext) or mimetypes.guess_type(str(name))[0] or "application/octet-stream"
 
 
 class ArtifactPublic(BaseModel):

@@ -8,8 +8,6 @@ allows.
 
 from __future__ import annotations
 
-import mimetypes
-import os
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -17,23 +15,10 @@ import anyio
 from fastapi.responses import StreamingResponse
 
 from api_schema.errors import ErrorCode
+from api_schema.jobs import artifact_media_type as media_type
 from service.errors import ApiError
 
 CHUNK = 256 * 1024
-_EXTRA_TYPES = {
-    ".usdc": "application/octet-stream",
-    ".usda": "text/plain",
-    ".usdz": "model/vnd.usdz+zip",
-    ".glb": "model/gltf-binary",
-    ".mp4": "video/mp4",
-    ".json": "application/json",
-    ".png": "image/png",
-}
-
-
-def media_type(path: Path | str) -> str:
-    ext = os.path.splitext(str(path))[1].lower()
-    return _EXTRA_TYPES.get(ext) or mimetypes.guess_type(str(path))[0] or "application/octet-stream"
 
 
 def parse_range(header: str | None, size: int) -> tuple[int, int] | None:

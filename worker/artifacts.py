@@ -2,30 +2,16 @@
 
 from __future__ import annotations
 
-import mimetypes
 from pathlib import Path
 
 from api_schema import ArtifactEvent, ArtifactPublic
+from api_schema.jobs import artifact_media_type as media_type
 from api_schema.store import JobRecord, utcnow
 from worker.store import WorkerStore
 
 # Bookkeeping files that are not results (the manifest is the runner's done-marker).
 _SKIP_NAMES = frozenset({"checkpoint.pt", "checkpoint.json", "manifest.json"})
 _SKIP_SUFFIXES = (".tmp", ".lock")
-_TYPES = {
-    ".usdc": "application/octet-stream",
-    ".usda": "text/plain",
-    ".usdz": "model/vnd.usdz+zip",
-    ".glb": "model/gltf-binary",
-    ".mp4": "video/mp4",
-    ".json": "application/json",
-    ".png": "image/png",
-}
-
-
-def media_type(name: str) -> str:
-    ext = Path(name).suffix.lower()
-    return _TYPES.get(ext) or mimetypes.guess_type(name)[0] or "application/octet-stream"
 
 
 def stage_outputs(stage_dir: Path) -> list[Path]:

@@ -190,6 +190,27 @@ class StageContext:
         self._checkpoint = None
 
     # -- progress ------------------------------------------------------------------------
+    def step_done(
+        self,
+        done: int,
+        total: int,
+        loss: torch.Tensor,
+        terms: dict[str, torch.Tensor],
+        *,
+        checkpoint_every: int,
+        save: Callable[[int], None],
+        preview_rgb: torch.Tensor,
+    ) -> None:
+        """End of an optimisation step of a training loop: every ``checkpoint_every`` steps
+        (but not the last, whose result the stage writes itself) ``save(done)`` and a
+        forced report with a preview of ``preview_rgb``; otherwise a rate-limited report."""
+        losses = {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
+        if done % checkpoint_every == 0 and done < total:
+            save(done)
+            self.report(done, total, losses, preview_png(preview_rgb), force=True)
+        else:
+            self.report(done, total, losses)
+
     def report(
         self,
         step: int,
@@ -215,34 +236,44 @@ class StageContext:
         self.sink.progress(Progress(self.stage, int(step), int(total), clean, eta, preview_png))
 
 
-def atomic_write_bytes(data: bytes, path: Path) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder."""
+def preview_png(rgb: torch.Tensor, max_side: int = 128) -> bytes:
+    """A progress preview: an [H, W, 3] image in [0, 1] as PNG bytes, at most ``max_side``
+    pixels on its longer side (b"" if encoding fails)."""
+    import cv2
+
+    img = np.asarray((rgb.detach().clamp(0, 1).cpu().numpy() * 255).round(), np.uint8)
+    h, w = img.shape[:2]
+    s = min(1.0, max_side / max(h, w))
+    if s < 1:
+        size = (max(1, round(w * s)), max(1, round(h * s)))
+        img = np.asarray(cv2.resize(img, size, interpolation=cv2.INTER_AREA), np.uint8)
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
+    return data.tobytes() if ok else b""
+
+
+def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
+    """``write(fh)`` into a temporary file in ``path``'s folder, fsync, ``os.replace``."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+            write(fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def atomic_write_bytes(data: bytes, path: Path) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder."""
+    _atomic_write(path, lambda fh: fh.write(data))
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
     """``torch.save`` through a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    _atomic_write(path, lambda fh: torch.save(obj, fh))
 
 
 def rng_state(np_rng: np.random.Generator, torch_gen: torch.Generator | None = None) -> dict:

@@ -264,19 +264,6 @@ def sample_frames(rng: np.random.Generator, window: int, k: int) -> np.ndarray:
     return np.sort(rng.choice(window, size=k, replace=False))
 
 
-def _preview_png(rgb: Tensor, max_side: int = 128) -> bytes:
-    import cv2
-
-    img = np.asarray((rgb.detach().clamp(0, 1).cpu().numpy() * 255).round(), np.uint8)
-    h, w = img.shape[:2]
-    s = min(1.0, max_side / max(h, w))
-    if s < 1:
-        size = (max(1, round(w * s)), max(1, round(h * s)))
-        img = np.asarray(cv2.resize(img, size, interpolation=cv2.INTER_AREA), np.uint8)
-    ok, data = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
-    return data.tobytes() if ok else b""
-
-
 class _Objective:
     """The loss of one step: sampled reference frames + geometric regularisers."""
 
@@ -402,13 +389,15 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
         loss, terms, rgb = objective(net, idx)
         loss.backward()
         opt.step()
-        done = step + 1
-        report = {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
-        if done % config.checkpoint_every == 0 and done < total:
-            save(done)
-            ctx.report(done, total, report, _preview_png(rgb), force=True)
-        else:
-            ctx.report(done, total, report)
+        ctx.step_done(
+            step + 1,
+            total,
+            loss,
+            terms,
+            checkpoint_every=config.checkpoint_every,
+            save=save,
+            preview_rgb=rgb,
+        )
     loop_s, loop_cpu = time.perf_counter() - t_loop, time.process_time() - c_loop
     steps_run = total - start
 

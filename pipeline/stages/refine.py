@@ -129,20 +129,6 @@ class _Problem:
         return total, terms, out
 
 
-def _preview_png(rgb: torch.Tensor, max_side: int = 128) -> bytes:
-    import cv2
-
-    img = (rgb.detach().clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
-    h, w = img.shape[:2]
-    s = min(1.0, max_side / max(h, w))
-    if s < 1:
-        img = cv2.resize(
-            img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA
-        )
-    ok, data = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
-    return data.tobytes() if ok else b""
-
-
 def _map_tensors(sg: SurfaceGaussians, fn: Callable[[torch.Tensor], torch.Tensor]):
     return SurfaceGaussians(
         face_index=fn(sg.face_index),
@@ -238,13 +224,15 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> RefineResu
         loss, terms, out = prob.losses(params, sg0)
         loss.backward()
         opt.step()
-        done = step + 1
-        report = {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
-        if done % config.checkpoint_every == 0 and done < total:
-            save(done)
-            ctx.report(done, total, report, _preview_png(out.rgb), force=True)
-        else:
-            ctx.report(done, total, report)
+        ctx.step_done(
+            step + 1,
+            total,
+            loss,
+            terms,
+            checkpoint_every=config.checkpoint_every,
+            save=save,
+            preview_rgb=out.rgb,
+        )
     loop_s = time.perf_counter() - t_loop
 
     with torch.no_grad():

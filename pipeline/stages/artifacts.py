@@ -177,30 +177,39 @@ def load_mesh(stage_dir: Path, stem: str = "mesh") -> TriMesh:
         return TriMesh(torch.from_numpy(z["verts"]), torch.from_numpy(z["faces"]), colors)
 
 
-def save_surface_gaussians(sg: SurfaceGaussians, path: Path) -> None:
-    _save_npz(
-        Path(path),
-        face_index=sg.face_index.detach().cpu().numpy().astype(np.int64),
-        barycentrics=sg.barycentrics.detach().cpu().numpy().astype(np.float32),
-        inplane_angle=sg.inplane_angle.detach().cpu().numpy().astype(np.float32),
-        log_scales=sg.log_scales.detach().cpu().numpy().astype(np.float32),
-        opacity_logit=sg.opacity_logit.detach().cpu().numpy().astype(np.float32),
-        colors=sg.colors.detach().cpu().numpy().astype(np.float32),
-        thickness=np.float64(sg.thickness),
+def surface_gaussians_arrays(sg: SurfaceGaussians, prefix: str = "") -> dict[str, np.ndarray]:
+    """The arrays a ``SurfaceGaussians`` is stored as (keys ``prefix + field``)."""
+    f32 = {
+        k: getattr(sg, k).detach().cpu().numpy().astype(np.float32)
+        for k in ("barycentrics", "inplane_angle", "log_scales", "opacity_logit", "colors")
+    }
+    return {
+        f"{prefix}face_index": sg.face_index.detach().cpu().numpy().astype(np.int64),
+        **{f"{prefix}{k}": v for k, v in f32.items()},
+        f"{prefix}thickness": np.asarray(sg.thickness, np.float64),
+    }
+
+
+def surface_gaussians_from_arrays(a: Any, prefix: str = "") -> SurfaceGaussians:
+    """The inverse of ``surface_gaussians_arrays`` (``a``: a mapping or an open npz)."""
+    return SurfaceGaussians(
+        face_index=torch.from_numpy(a[f"{prefix}face_index"]),
+        barycentrics=torch.from_numpy(a[f"{prefix}barycentrics"]),
+        inplane_angle=torch.from_numpy(a[f"{prefix}inplane_angle"]),
+        log_scales=torch.from_numpy(a[f"{prefix}log_scales"]),
+        opacity_logit=torch.from_numpy(a[f"{prefix}opacity_logit"]),
+        colors=torch.from_numpy(a[f"{prefix}colors"]),
+        thickness=float(a[f"{prefix}thickness"]),
     )
+
+
+def save_surface_gaussians(sg: SurfaceGaussians, path: Path) -> None:
+    _save_npz(Path(path), **surface_gaussians_arrays(sg))
 
 
 def load_surface_gaussians(path: Path) -> SurfaceGaussians:
     with np.load(Path(path)) as z:
-        return SurfaceGaussians(
-            face_index=torch.from_numpy(z["face_index"]),
-            barycentrics=torch.from_numpy(z["barycentrics"]),
-            inplane_angle=torch.from_numpy(z["inplane_angle"]),
-            log_scales=torch.from_numpy(z["log_scales"]),
-            opacity_logit=torch.from_numpy(z["opacity_logit"]),
-            colors=torch.from_numpy(z["colors"]),
-            thickness=float(z["thickness"]),
-        )
+        return surface_gaussians_from_arrays(z)
 
 
 def save_coarse(result: CoarseResult, stage_dir: Path) -> None:

@@ -236,6 +236,12 @@ class StageContext:
         self.sink.progress(Progress(self.stage, int(step), int(total), clean, eta, preview_png))
 
 
+def lr_factor(step: int, total: int, final: float) -> float:
+    """Learning-rate factor of a training loop: exponential decay from 1 to ``final`` over
+    the run (stateless, so a resumed run is exact)."""
+    return 1.0 if total <= 1 else final ** (step / (total - 1))
+
+
 def preview_png(rgb: torch.Tensor, max_side: int = 128) -> bytes:
     """A progress preview: an [H, W, 3] image in [0, 1] as PNG bytes, at most ``max_side``
     pixels on its longer side (b"" if encoding fails)."""

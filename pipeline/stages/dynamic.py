@@ -59,12 +59,20 @@ from pipeline.losses.arap import ArapWeights, arap_energy, arap_weights
 from pipeline.losses.image import mask_iou, mask_l2, psnr, rgb_l2
 from pipeline.losses.mesh_reg import face_pairs, normal_consistency
 from pipeline.render import render
-from pipeline.stages.artifacts import PreprocessResult, RefineResult, write_json, write_png
+from pipeline.stages.artifacts import (
+    PreprocessResult,
+    RefineResult,
+    surface_gaussians_arrays,
+    surface_gaussians_from_arrays,
+    write_json,
+    write_png,
+)
 from pipeline.stages.context import (
     StageContext,
     StageInterrupted,
     atomic_torch_save,
     atomic_write_bytes,
+    lr_factor,
     restore_rng_state,
     rng_state,
 )
@@ -242,11 +250,6 @@ def _resize_targets(rgb: np.ndarray, masks: np.ndarray, res: int) -> tuple[np.nd
     return out_rgb.astype(np.float32), np.clip(out_m, 0, 1).astype(np.float32)
 
 
-def _lr_factor(step: int, total: int, final: float) -> float:
-    """Exponential decay from 1 to ``final`` over the run (stateless, so resume is exact)."""
-    return 1.0 if total <= 1 else final ** (step / (total - 1))
-
-
 def frame_window(step: int, total: int, n_frames: int, cfg: DynamicConfig) -> int:
     """How many of the first frames the sampler may draw from at ``step`` (the curriculum:
     grows linearly over ``time_warmup · total`` steps from ``frames_per_step`` to all)."""
@@ -383,7 +386,7 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
             save(step)
             raise StageInterrupted(ctx.stage, step)
         for group in opt.param_groups:
-            group["lr"] = cfg.lr * _lr_factor(step, total, cfg.lr_final_factor)
+            group["lr"] = cfg.lr * lr_factor(step, total, cfg.lr_final_factor)
         idx = sample_frames(np_rng, frame_window(step, total, T, cfg), cfg.frames_per_step)
         opt.zero_grad(set_to_none=True)
         loss, terms, rgb = objective(net, idx)
@@ -546,13 +549,7 @@ def save_result(result: DynamicResult, stage_dir: Path) -> None:
         "gs_colors": result.gs_colors,
         "rest_verts": m.verts.detach().cpu().float().numpy(),
         "faces": m.faces.detach().cpu().numpy().astype(np.int64),
-        "sg_face_index": sg.face_index.detach().cpu().numpy().astype(np.int64),
-        "sg_barycentrics": sg.barycentrics.detach().cpu().float().numpy(),
-        "sg_inplane_angle": sg.inplane_angle.detach().cpu().float().numpy(),
-        "sg_log_scales": sg.log_scales.detach().cpu().float().numpy(),
-        "sg_opacity_logit": sg.opacity_logit.detach().cpu().float().numpy(),
-        "sg_colors": sg.colors.detach().cpu().float().numpy(),
-        "sg_thickness": np.asarray(sg.thickness, np.float64),
+        **surface_gaussians_arrays(sg, prefix="sg_"),
     }
     if m.vert_colors is not None:
         arrays["vert_colors"] = m.vert_colors.detach().cpu().float().numpy()
@@ -572,15 +569,7 @@ def load(stage_dir: Path) -> DynamicResult:
         a = {k: z[k] for k in z.files}
     colors = torch.from_numpy(a["vert_colors"]) if "vert_colors" in a else None
     mesh = TriMesh(torch.from_numpy(a["rest_verts"]), torch.from_numpy(a["faces"]), colors)
-    sg = SurfaceGaussians(
-        face_index=torch.from_numpy(a["sg_face_index"]),
-        barycentrics=torch.from_numpy(a["sg_barycentrics"]),
-        inplane_angle=torch.from_numpy(a["sg_inplane_angle"]),
-        log_scales=torch.from_numpy(a["sg_log_scales"]),
-        opacity_logit=torch.from_numpy(a["sg_opacity_logit"]),
-        colors=torch.from_numpy(a["sg_colors"]),
-        thickness=float(a["sg_thickness"]),
-    )
+    sg = surface_gaussians_from_arrays(a, prefix="sg_")
     metrics_path = stage_dir / "metrics.json"
     metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
     return DynamicResult(

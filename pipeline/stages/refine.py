@@ -49,7 +49,13 @@ from pipeline.stages.artifacts import (
     write_json,
     write_png,
 )
-from pipeline.stages.context import StageContext, StageInterrupted, restore_rng_state, rng_state
+from pipeline.stages.context import (
+    StageContext,
+    StageInterrupted,
+    lr_factor,
+    restore_rng_state,
+    rng_state,
+)
 from pipeline.stages.errors import DeviceUnavailable, GuidanceUnavailable
 from pipeline.structures import SurfaceGaussians, TriMesh
 
@@ -70,11 +76,6 @@ def resolve_device(name: str) -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise DeviceUnavailable("device 'cuda' was requested but CUDA is not available")
     return torch.device(name)
-
-
-def _lr_factor(step: int, total: int, final: float) -> float:
-    """Exponential decay from 1 to ``final`` over the run (stateless, so resume is exact)."""
-    return 1.0 if total <= 1 else final ** (step / (total - 1))
 
 
 class _Problem:
@@ -219,7 +220,7 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> RefineResu
             save(step)
             raise StageInterrupted(ctx.stage, step)
         for group in opt.param_groups:
-            group["lr"] = base_lr[group["name"]] * _lr_factor(step, total, cfg.lr_final_factor)
+            group["lr"] = base_lr[group["name"]] * lr_factor(step, total, cfg.lr_final_factor)
         opt.zero_grad(set_to_none=True)
         loss, terms, out = prob.losses(params, sg0)
         loss.backward()

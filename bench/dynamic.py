@@ -10,26 +10,54 @@ white at --res, four RGBA test views, ground-truth meshes), then, as a user woul
 
 After each variant the result is scored against the ground truth
 (``pipeline.stages.dynamic_eval``; the synthetic world is mapped into the pipeline's
-normalised world from the preprocess crop record):
+normalised world from the preprocess crop record). JSON rows (``--json``), one per scene and
+variant, and the printed table's columns:
 
-- ``ref_psnr``: reference-view PSNR, mean over all frames (the stage's own metric);
-- ``test_mask_iou``: mask IoU in the four test views (az090/180/270 el0, az045 el30), the
-  learned Gaussians rendered from the stored cameras, alpha > 0.5 vs the RGBA alpha > 0.5;
-- ``chamfer_learned_hi`` / ``chamfer_static_hi``: Chamfer distance (ground-truth units) to
-  the ground-truth mesh, mean over the third of the frames with the most motion, for the
-  learned result and for the unmoved rest (refined) mesh;
-- ``seconds``: the dynamic stage's time from its manifest; ``cpu_s`` the process CPU time of
-  its training loop (this machine is shared, so wall time is noisy); ``peak_mb``: peak
-  resident memory (VmHWM) of the process that ran the dynamic stage.
+- ``scene``, ``variant``;
+- ``ref_psnr`` (PSNR): reference-view PSNR, mean over all frames (the stage's own metric);
+- ``test_mask_iou`` (IoU4): mask IoU in the four test views (az090/180/270 el0, az045
+  el30), the learned Gaussians rendered from the stored cameras, alpha > 0.5 vs the RGBA
+  alpha > 0.5, mean over views and frames;
+- ``chamfer_learned_hi`` / ``chamfer_static_hi`` (CD_hi / CD_rest): Chamfer distance
+  (ground-truth units) to the ground-truth mesh, mean over the third of the frames with the
+  most motion, for the learned result and for the unmoved rest (refined) mesh; ``ratio`` =
+  CD_hi / CD_rest (printed only);
+- ``motion_fidelity`` (motion): surface-motion fidelity, 1 − mean‖(r_t − r_0) − (g_t −
+  g_0)‖ / mean‖g_t − g_0‖ over the higher-motion half of the frames, each result vertex
+  tied at frame 0 to its closest point on the ground-truth surface and g_t that surface
+  point carried by the truth (``dynamic_eval.motion_fidelity``): 1 = the truth's motion,
+  0 = no better than the unmoved rest mesh, < 0 worse; ``motion_err_hi`` /
+  ``motion_truth_hi`` its two means (ground-truth units);
+- ``seconds`` (dyn s): the dynamic stage's time from its manifest; ``cpu_s`` (cpu s) the
+  process CPU time of its training loop (this machine is shared, so wall time is noisy);
+  ``peak_mb`` (MB): peak resident memory (VmHWM) of the process that ran the dynamic stage;
+- JSON only: ``process_s`` / ``static_process_s`` (wall time of the variant's and of the
+  static stages' ``dm4d run``), ``rest_psnr``, ``ref_psnr_min``, ``ref_mask_iou``,
+  ``chamfer_rest_frame0``, ``chamfer_learned_mean`` / ``chamfer_static_mean`` (all frames),
+  ``test_mask_iou_per_view``, ``steps``, ``seconds_per_step``, ``load_avg``, ``overrides``.
 
-Targets (issue 5, preview preset, 256²): ref_psnr >= 28 dB mean, chamfer_learned_hi <=
-0.5 · chamfer_static_hi, seconds <= 600 per scene.
+Targets (preview preset, 256²), printed as met / NOT met after the table; the exit code is
+0 only when every printed target is met (1 otherwise; the run is still a report):
 
-Variants: default (hybrid skinning, heat geodesics, ARAP + normal consistency, depth prior),
+- issue 5, the default variant on every scene: ref_psnr >= 28 dB mean, chamfer_learned_hi
+  <= 0.5 · chamfer_static_hi, seconds <= 600;
+- motion fidelity of the default variant >= 0.8 on bend, limb, touching and >= 0.6 on
+  twist, swing, turn, htwist;
+- the compare summary, per scene that ran both default and tracks_off: default ref_psnr >=
+  tracks_off ref_psnr − 0.5 dB; default test_mask_iou >= tracks_off's (not lower); time
+  ratio default seconds / tracks_off seconds <= 1.3. The summary (motion fidelity of each,
+  PSNR and IoU differences default − tracks_off, time ratio) is always printed at the end;
+  ``--compare rows.json`` prints it again for rows written earlier, without running.
+
+Variants: default (hybrid skinning, heat geodesics, ARAP + normal consistency, depth prior,
+tracks, strain term), tracks_off (dynamic.tracks=false), strain_off (dynamic.w_strain=0),
 lbs, dqs, euclidean, arap_off, nc_off (Table 2 of the paper), depth_off (w_depth = 0).
+Default variants: default, tracks_off.
 
     .venv/bin/python bench/dynamic.py [--json PATH] [--scenes bend,twist]
-        [--variants default,lbs,dqs,euclidean,arap_off] [--ablation-scenes twist] [--quick]
+        [--variants default,tracks_off,strain_off,lbs,dqs,euclidean,arap_off]
+        [--ablation-scenes twist] [--quick]
+    .venv/bin/python bench/dynamic.py --compare PATH   # the summary of saved rows
 """
 
 from __future__ import annotations
@@ -44,9 +72,11 @@ import tempfile
 import time
 from pathlib import Path
 
-SCENES = ("bend", "limb", "twist", "touching")
+SCENES = ("bend", "limb", "twist", "touching", "swing", "turn", "htwist")
 VARIANTS: dict[str, list[str]] = {
     "default": [],
+    "tracks_off": ["dynamic.tracks=false"],
+    "strain_off": ["dynamic.w_strain=0"],
     "lbs": ["dynamic.skinning=lbs"],
     "dqs": ["dynamic.skinning=dqs"],
     "euclidean": ["dynamic.graph=euclidean"],
@@ -54,7 +84,7 @@ VARIANTS: dict[str, list[str]] = {
     "nc_off": ["dynamic.normal_consistency=off"],
     "depth_off": ["dynamic.w_depth=0"],  # without the depth prior (not in the paper)
 }
-DEFAULT_VARIANTS = ("default", "lbs", "dqs", "euclidean", "arap_off")
+DEFAULT_VARIANTS = ("default", "tracks_off")
 QUICK = ["dynamic.steps=60", "refine.steps=60", "coarse.target_faces=1500"]
 
 
@@ -134,6 +164,9 @@ def run_scene(scene: str, variants: list[str], work: Path, args: argparse.Namesp
             "test_mask_iou": round(score["test_mask_iou"], 4),
             "chamfer_learned_hi": round(score["chamfer_learned_hi"], 5),
             "chamfer_static_hi": round(score["chamfer_static_hi"], 5),
+            "motion_fidelity": round(score["motion_fidelity"], 4),
+            "motion_err_hi": round(score["motion_err_hi"], 5),
+            "motion_truth_hi": round(score["motion_truth_hi"], 5),
             "seconds": round(manifest["seconds"], 1),
             "peak_mb": round(peak, 1),
             "cpu_s": round((m["cpu_seconds_per_step"] or 0) * steps, 1),
@@ -158,7 +191,7 @@ def run_scene(scene: str, variants: list[str], work: Path, args: argparse.Namesp
 
 HEADER = (
     f"{'scene':<9} {'variant':<10} {'PSNR':>6} {'IoU4':>6} {'CD_hi':>7} {'CD_rest':>7} "
-    f"{'ratio':>5} {'dyn s':>6} {'cpu s':>6} {'MB':>6}"
+    f"{'ratio':>5} {'motion':>6} {'dyn s':>6} {'cpu s':>6} {'MB':>6}"
 )
 
 
@@ -167,9 +200,95 @@ def _print_row(r: dict) -> None:
     print(
         f"{r['scene']:<9} {r['variant']:<10} {r['ref_psnr']:6.2f} {r['test_mask_iou']:6.3f} "
         f"{r['chamfer_learned_hi']:7.4f} {r['chamfer_static_hi']:7.4f} {ratio:5.2f} "
-        f"{r['seconds']:6.0f} {r['cpu_s']:6.0f} {r['peak_mb']:6.0f}",
+        f"{r['motion_fidelity']:6.3f} {r['seconds']:6.0f} {r['cpu_s']:6.0f} {r['peak_mb']:6.0f}",
         flush=True,
     )
+
+
+MOTION_TARGETS = {"bend": 0.8, "limb": 0.8, "touching": 0.8, "twist": 0.6, "swing": 0.6,
+                  "turn": 0.6, "htwist": 0.6}  # fmt: skip
+PSNR_SLACK_DB = 0.5  # default ref PSNR >= tracks_off - this
+TIME_RATIO_MAX = 1.3  # default seconds / tracks_off seconds
+
+
+def _mark(ok: bool) -> str:
+    return "met" if ok else "NOT met"
+
+
+def summarize(rows: list[dict]) -> tuple[list[str], bool]:
+    """The compare summary (default vs tracks_off per scene) and every target's verdict, as
+    printed lines, and whether all the printed targets are met."""
+    by: dict[str, dict[str, dict]] = {}
+    for r in rows:
+        by.setdefault(r["scene"], {})[r["variant"]] = r
+    lines = [
+        "",
+        "compare: default vs tracks_off (d = default - tracks_off; time = default s / "
+        "tracks_off s)",
+        f"{'scene':<9} {'motion':>6} {'off':>6} {'target':>6} {'dPSNR':>6} {'dIoU4':>7} "
+        f"{'time':>5}  failing",
+    ]
+    verdicts: dict[str, list[bool]] = {"old": [], "motion": [], "psnr": [], "iou": [], "time": []}
+    for scene, vs in by.items():
+        d, o = vs.get("default"), vs.get("tracks_off")
+        if d is None:
+            lines.append(f"{scene:<9} (no default row)")
+            continue
+        fail = []
+        old = (
+            d["ref_psnr"] >= 28
+            and d["chamfer_learned_hi"] <= 0.5 * d["chamfer_static_hi"]
+            and d["seconds"] <= 600
+        )
+        verdicts["old"].append(old)
+        fail += [] if old else ["issue-5"]
+        target = MOTION_TARGETS.get(scene)
+        if target is not None:
+            ok = d["motion_fidelity"] >= target
+            verdicts["motion"].append(ok)
+            fail += [] if ok else ["motion"]
+        cells = f"{d['motion_fidelity']:6.3f} "
+        if o is None:
+            cells += f"{'-':>6} {'' if target is None else f'{target:.1f}':>6} " + " " * 21
+            fail.append("(no tracks_off row)")
+        else:
+            dpsnr = d["ref_psnr"] - o["ref_psnr"]
+            diou = d["test_mask_iou"] - o["test_mask_iou"]
+            ratio = d["seconds"] / max(o["seconds"], 1e-9)
+            for key, ok in (
+                ("psnr", dpsnr >= -PSNR_SLACK_DB),
+                ("iou", d["test_mask_iou"] >= o["test_mask_iou"]),
+                ("time", ratio <= TIME_RATIO_MAX),
+            ):
+                verdicts[key].append(ok)
+                fail += [] if ok else [key]
+            cells += (
+                f"{o['motion_fidelity']:6.3f} {'' if target is None else f'{target:.1f}':>6} "
+                f"{dpsnr:+6.2f} {diou:+7.4f} {ratio:5.2f}"
+            )
+        lines.append(f"{scene:<9} {cells}  {' '.join(fail)}")
+    checks = [
+        ("old", "default: ref PSNR >= 28 dB, CD_hi <= 0.5 CD_rest, dynamic <= 600 s"),
+        (
+            "motion",
+            "default motion fidelity >= 0.8 on bend, limb, touching; >= 0.6 on twist, "
+            "swing, turn, htwist",
+        ),  # fmt: skip
+        ("psnr", f"default ref PSNR >= tracks_off - {PSNR_SLACK_DB} dB"),
+        ("iou", "default test IoU >= tracks_off (not lower)"),
+        ("time", f"dynamic time default / tracks_off <= {TIME_RATIO_MAX}"),
+    ]
+    lines.append("targets:")
+    all_ok = True
+    for key, text in checks:
+        v = verdicts[key]
+        if not v:
+            lines.append(f"  {text}: n/a (no rows to check)")
+            continue
+        all_ok &= all(v)
+        lines.append(f"  {text}: {_mark(all(v))} ({sum(v)}/{len(v)} scenes)")
+    lines.append(f"all printed targets: {_mark(all_ok)}")
+    return lines, all_ok
 
 
 def main() -> int:
@@ -193,7 +312,17 @@ def main() -> int:
     ap.add_argument("--fresh", action="store_true", help="delete existing jobs first")
     ap.add_argument("--quick", action="store_true", help=f"smoke run: {' '.join(QUICK)}")
     ap.add_argument("--json", type=Path, help="write the rows as JSON here")
+    ap.add_argument(
+        "--compare",
+        type=Path,
+        metavar="JSON",
+        help="print the compare summary and targets of rows saved by --json; runs nothing",
+    )
     args = ap.parse_args()
+    if args.compare is not None:
+        lines, ok = summarize(json.loads(args.compare.read_text()))
+        print("\n".join(lines))
+        return 0 if ok else 1
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
@@ -210,17 +339,8 @@ def main() -> int:
         if args.json:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(rows, indent=2) + "\n")
-    default = [r for r in rows if r["variant"] == "default"]
-    ok = all(
-        r["ref_psnr"] >= 28
-        and r["chamfer_learned_hi"] <= 0.5 * r["chamfer_static_hi"]
-        and r["seconds"] <= 600
-        for r in default
-    )
-    print(
-        "targets for the default variant (PSNR >= 28 dB, CD_hi <= 0.5 CD_rest, <= 600 s): "
-        f"{'met' if ok else 'NOT met'}"
-    )
+    lines, ok = summarize(rows)
+    print("\n".join(lines), flush=True)
     return 0 if ok else 1
 
 

@@ -28,6 +28,27 @@ projected with the pipeline's camera covers the preprocess mask with IoU ≥ 0.9
 units. Test-view mask IoU: the learned Gaussians mapped into the source world, rendered
 from the stored test cameras (centres mapped, orientations turned by M^T, sizes divided by
 s), alpha > 0.5 against the RGBA frames' alpha > 0.5.
+
+**Surface-motion fidelity.** Chamfer mixes shape error with motion error (a good shape that
+slides along the surface scores well; a rest-pose shape error scores badly in every frame).
+:func:`motion_fidelity` scores the motion alone. The result's vertices of every frame are
+mapped into the source world (x_source = M^T (x_pipeline − b) / s). At frame 0 each mapped
+vertex r_0 is tied to its exact closest point on the ground-truth frame-0 surface (face and
+barycentrics, :func:`closest_surface_point`); g_t is that face and those barycentrics on
+ground-truth frame t's vertices, so g_0 is the tie itself and g_t − g_0 is where the truth
+carries the tied surface point. Over the selected frames S and all result vertices v:
+
+    fidelity = 1 − mean_{t∈S,v} ‖(r_t − r_0) − (g_t − g_0)‖ / mean_{t∈S,v} ‖g_t − g_0‖.
+
+S is the higher-motion half of the moving frames: frames 1..T−1 ranked by mean_v ‖g_t − g_0‖,
+the ceil((T − 1) / 2) largest, sorted (frames 8..15 of 16 for a monotone motion). 1 is the
+truth's motion exactly; 0 is the unmoved rest mesh (r_t = r_0 makes the numerator equal the
+denominator), so no separate static score is reported; < 0 is worse than not moving
+(−1 for a motion exactly opposite to the truth's). A vertex off the surface by a constant
+normal offset h on a part turning rigidly by θ costs h · 2 sin(θ/2), the same as a tie that
+sits h from the vertex's true correspondence. Ratios of means in source units (not a mean
+of per-vertex ratios), so slow vertices near a fixed end do not dominate; per-frame values
+use the same ratio within one frame.
 """
 
 from __future__ import annotations
@@ -195,6 +216,178 @@ def high_motion_frames(gt_verts: np.ndarray, frac: float = 1.0 / 3.0) -> np.ndar
     return np.sort(np.argsort(-disp, kind="stable")[:n])
 
 
+def closest_point_on_triangles(
+    p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
+) -> np.ndarray:
+    """Barycentrics [N, 3] (of a, b, c) of the exact closest point to ``p`` on each triangle
+    (a[i], b[i], c[i]); all [N, 3] float64. Ericson's Voronoi-region test (Real-Time Collision
+    Detection, 5.1.5), vectorised; a degenerate triangle falls to an edge or vertex region."""
+    p, a, b, c = (np.asarray(x, np.float64) for x in (p, a, b, c))
+    ab, ac = b - a, c - a
+    ap, bp, cp = p - a, p - b, p - c
+
+    def dot(x, y):
+        return np.einsum("ij,ij->i", x, y)
+
+    d1, d2 = dot(ab, ap), dot(ac, ap)
+    d3, d4 = dot(ab, bp), dot(ac, bp)
+    d5, d6 = dot(ab, cp), dot(ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+
+    def ratio(num, den):
+        return num / np.where(den == 0, 1.0, den)
+
+    n = len(p)
+    # interior first, then the regions in reverse order of Ericson's tests, so that the
+    # first test that holds wins
+    den = va + vb + vc
+    v, w = ratio(vb, den), ratio(vc, den)
+    bary = np.stack([1 - v - w, v, w], axis=1)
+    regions = [
+        # edge BC
+        (
+            (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0),
+            lambda t: np.stack([np.zeros(n), 1 - t, t], 1),
+            ratio(d4 - d3, (d4 - d3) + (d5 - d6)),
+        ),
+        # edge AC
+        (
+            (vb <= 0) & (d2 >= 0) & (d6 <= 0),
+            lambda t: np.stack([1 - t, np.zeros(n), t], 1),
+            ratio(d2, d2 - d6),
+        ),
+        # vertex C
+        ((d6 >= 0) & (d5 <= d6), lambda t: np.tile([0.0, 0.0, 1.0], (n, 1)), None),
+        # edge AB
+        (
+            (vc <= 0) & (d1 >= 0) & (d3 <= 0),
+            lambda t: np.stack([1 - t, t, np.zeros(n)], 1),
+            ratio(d1, d1 - d3),
+        ),
+        # vertex B
+        ((d3 >= 0) & (d4 <= d3), lambda t: np.tile([0.0, 1.0, 0.0], (n, 1)), None),
+        # vertex A
+        ((d1 <= 0) & (d2 <= 0), lambda t: np.tile([1.0, 0.0, 0.0], (n, 1)), None),
+    ]
+    for mask, make, t in regions:
+        bary = np.where(mask[:, None], make(t), bary)
+    return bary
+
+
+@dataclass(frozen=True)
+class SurfaceTie:
+    """Closest points on a triangle mesh: per query point its face, barycentrics and
+    distance. ``at(verts)`` places the same surface points on other vertex positions."""
+
+    face: np.ndarray  # [N] int64
+    bary: np.ndarray  # [N, 3] float64
+    distance: np.ndarray  # [N] float64
+    faces: np.ndarray  # [F, 3] int64, the mesh's
+
+    def at(self, verts: np.ndarray) -> np.ndarray:
+        """The tied points on vertices ``verts`` [..., V, 3] -> [..., N, 3]."""
+        tri = np.asarray(verts, np.float64)[..., self.faces[self.face], :]  # [..., N, 3, 3]
+        return np.einsum("...nkd,nk->...nd", tri, self.bary)
+
+
+def closest_surface_point(
+    points: np.ndarray, verts: np.ndarray, faces: np.ndarray, chunk: int = 200_000
+) -> SurfaceTie:
+    """The exact closest point on the triangle mesh (``verts`` [V, 3], ``faces`` [F, 3]) to
+    each of ``points`` [N, 3]. Candidates: every face whose centroid lies within
+    (distance to the nearest mesh vertex) + (largest centroid-to-corner radius) of the
+    point, which contains every face at least as close as that vertex; each candidate is
+    solved exactly and the nearest kept (the lowest face index on a tie)."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    v = np.asarray(verts, np.float64)
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0:
+        raise EvaluationError("the mesh has no faces to tie points to")
+    tri = v[f]  # [F, 3, 3]
+    centroid = tri.mean(1)
+    radius = float(np.linalg.norm(tri - centroid[:, None], axis=-1).max())
+    used = np.unique(f)
+    ub, _ = cKDTree(v[used]).query(pts)
+    cand = cKDTree(centroid).query_ball_point(pts, ub * (1 + 1e-9) + radius + 1e-12)
+    counts = np.array([len(c) for c in cand], np.int64)
+    qi = np.repeat(np.arange(len(pts)), counts)
+    fi = np.concatenate([np.sort(np.asarray(c, np.int64)) for c in cand])
+    best_d = np.full(len(pts), np.inf)
+    best_f = np.zeros(len(pts), np.int64)
+    best_b = np.zeros((len(pts), 3))
+    for s in range(0, len(qi), chunk):
+        q, fc = qi[s : s + chunk], fi[s : s + chunk]
+        t = tri[fc]
+        bary = closest_point_on_triangles(pts[q], t[:, 0], t[:, 1], t[:, 2])
+        d = np.linalg.norm(np.einsum("nkd,nk->nd", t, bary) - pts[q], axis=1)
+        # the nearest candidate per point, the first (lowest face) among equals
+        order = np.lexsort((fc, d, q))
+        q_o = q[order]
+        first = np.ones(len(q_o), bool)
+        first[1:] = q_o[1:] != q_o[:-1]
+        sel = order[first]
+        better = d[sel] < best_d[q[sel]]
+        upd = sel[better]
+        best_d[q[upd]], best_f[q[upd]], best_b[q[upd]] = d[upd], fc[upd], bary[upd]
+    return SurfaceTie(best_f, best_b, best_d, f)
+
+
+@dataclass(frozen=True)
+class MotionScore:
+    """:func:`motion_fidelity`'s result; errors in ground-truth units."""
+
+    fidelity: float
+    per_frame: list[float]  # over ``frames``
+    frames: list[int]  # the selected higher-motion half (indices into the result's frames)
+    err_hi: float  # mean ‖(r_t − r_0) − (g_t − g_0)‖ over the selected frames and vertices
+    truth_hi: float  # mean ‖g_t − g_0‖ over the same
+    tie_distance: float  # mean distance of r_0 to its tie on the frame-0 truth
+
+    def as_dict(self) -> dict:
+        return {
+            "motion_fidelity": self.fidelity,
+            "motion_fidelity_per_frame": list(self.per_frame),
+            "motion_frames": list(self.frames),
+            "motion_err_hi": self.err_hi,
+            "motion_truth_hi": self.truth_hi,
+            "motion_tie_distance": self.tie_distance,
+        }
+
+
+def motion_fidelity(
+    result_verts_src: np.ndarray, truth_verts: np.ndarray, truth_faces: np.ndarray
+) -> MotionScore:
+    """Surface-motion fidelity (module docstring) of the result's vertices
+    ``result_verts_src`` [T, V, 3], already in the source world, against the ground-truth
+    vertices ``truth_verts`` [T, Vg, 3] (the same T frames) on ``truth_faces`` [Fg, 3]."""
+    r = np.asarray(result_verts_src, np.float64)
+    g_all = np.asarray(truth_verts, np.float64)
+    if r.ndim != 3 or g_all.ndim != 3 or r.shape[-1] != 3 or g_all.shape[-1] != 3:
+        raise EvaluationError(f"expected [T, V, 3] vertices, got {r.shape} and {g_all.shape}")
+    if len(r) != len(g_all):
+        raise EvaluationError(f"{len(r)} result frames but {len(g_all)} truth frames")
+    if len(r) < 2:
+        raise EvaluationError("motion fidelity needs at least two frames")
+    tie = closest_surface_point(r[0], g_all[0], truth_faces)
+    g = tie.at(g_all)  # [T, V, 3]
+    truth_disp = np.linalg.norm(g - g[:1], axis=-1)  # [T, V]
+    err = np.linalg.norm((r - r[:1]) - (g - g[:1]), axis=-1)  # [T, V]
+    moving = np.arange(1, len(r))
+    n = math.ceil(len(moving) / 2)
+    rank = np.argsort(-truth_disp[moving].mean(1), kind="stable")
+    frames = np.sort(moving[rank[:n]])
+    e_hi, d_hi = float(err[frames].mean()), float(truth_disp[frames].mean())
+    if not d_hi > 0:
+        raise EvaluationError("the ground truth does not move: motion fidelity is undefined")
+    e_f, d_f = err[frames].mean(1), truth_disp[frames].mean(1)
+    per = [1.0 - float(e) / float(d) if d > 0 else float("nan") for e, d in zip(e_f, d_f)]
+    return MotionScore(
+        1.0 - e_hi / d_hi, per, frames.tolist(), e_hi, d_hi, float(tie.distance.mean())
+    )
+
+
 def evaluate(
     verts: np.ndarray,
     rest_verts: np.ndarray,
@@ -207,8 +400,9 @@ def evaluate(
     chamfer_samples: int = 20_000,
     backend: Backend = "auto",
 ) -> dict:
-    """Chamfer (learned and unmoved rest mesh) per frame and over the high-motion third, and
-    the test-view mask IoU (when ``gaussians_per_frame`` is given). ``verts`` [T, V, 3] are
+    """Chamfer (learned and unmoved rest mesh) per frame and over the high-motion third, the
+    surface-motion fidelity (:func:`motion_fidelity`, ``motion_*`` keys) and the test-view
+    mask IoU (when ``gaussians_per_frame`` is given). ``verts`` [T, V, 3] are
     the result's per-frame vertices and ``rest_verts`` [V, 3] the unmoved (refined) mesh,
     both in the pipeline world; frame i is source frame ``record.frame_indices[i]``."""
     T = len(verts)
@@ -240,6 +434,8 @@ def evaluate(
         "chamfer_learned_mean": float(np.mean(learned)),
         "chamfer_static_mean": float(np.mean(static)),
     }
+    src_verts = np.stack([wm.to_source(verts[i]) for i in range(T)])
+    out |= motion_fidelity(src_verts, gt, truth.faces).as_dict()
     if gaussians_per_frame is not None:
         ious: dict[str, list[float]] = {}
         for view in views:

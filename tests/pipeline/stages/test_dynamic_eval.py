@@ -156,6 +156,9 @@ def test_evaluate_the_truth_itself(preprocessed):
     assert out["chamfer_static"][0] < 0.006
     assert out["chamfer_static_hi"] > 5 * out["chamfer_learned_hi"]
     assert out["hi_frames"] == [2, 3]
+    # the truth's own motion, mapped there and back: surface-motion fidelity 1
+    assert out["motion_fidelity"] == pytest.approx(1.0, abs=1e-6)
+    assert out["motion_frames"] == [2, 3] and out["motion_truth_hi"] > 0.05
     # the same Gaussians bound in the source world and rendered there directly
     direct = []
     for view in ("az090_el00", "az180_el00", "az270_el00", "az045_el30"):

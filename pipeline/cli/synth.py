@@ -7,7 +7,7 @@ import logging
 
 # Kept literal so that ``dm4d --help`` does not import torch; a test checks it equals
 # pipeline.synthetic.SCENES.
-SCENE_NAMES = ("bend", "limb", "twist", "touching")
+SCENE_NAMES = ("bend", "limb", "twist", "touching", "swing", "turn", "htwist")
 
 _DESCRIPTION = """\
 Render one of the procedural 4D scenes (known geometry and motion) into a dataset folder:
@@ -19,6 +19,12 @@ scenes:
   twist     a flat bar twisting 180 deg about its axis (linear blend skinning collapses)
   touching  a split ring whose tips are 0.02 apart in space but ~1.7 apart on the surface
             (Euclidean neighbours go wrong)
+  swing     two legs hanging from a bridge swing towards / away from the camera in
+            opposite phase; one passes in front of the other (occlusion)
+  turn      an asymmetric bent tube turning rigidly +-60 deg about the vertical axis
+            (sides hidden in the first frame come into view)
+  htwist    a flat bar along X twisting 180 deg about the horizontal X axis (the faces
+            turn away from the camera)
 """
 
 _EPILOG = """\

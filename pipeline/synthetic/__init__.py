@@ -1,11 +1,12 @@
 """Synthetic 4D scenes with known motion, a small mesh rasterizer and a dataset writer.
 
-Owns: procedural scenes (``bend``, ``limb``, ``twist``, ``touching``) with fixed topology,
-known per-frame vertices and an analytic local rigid deformation field (``scenes``); the
-tube meshes and colours they are built from (``primitives``); an independent z-buffer
-triangle rasterizer with Lambert + ambient shading and supersampling (``raster``, Numba fast
-path + numpy reference twin); byte-deterministic PNG/mp4/npz/JSON writers (``files``); and
-the ``dm4d synth`` dataset layout (``dataset``). See docs/synthetic.md.
+Owns: procedural scenes (``bend``, ``limb``, ``twist``, ``touching``, ``swing``, ``turn``,
+``htwist``) with fixed topology, known per-frame vertices and an analytic local rigid
+deformation field (``scenes``); the tube meshes and colours they are built from
+(``primitives``); an independent z-buffer triangle rasterizer with Lambert + ambient shading
+and supersampling (``raster``, Numba fast path + numpy reference twin); ground-truth 2D
+surface tracks with visibility (``tracks``); byte-deterministic PNG/mp4/npz/JSON writers
+(``files``); and the ``dm4d synth`` dataset layout (``dataset``). See docs/synthetic.md.
 
 Import direction: this package sits in the layer above ``geometry``; it imports
 ``pipeline.structures``, ``pipeline.conventions`` and ``pipeline.geometry`` only, never
@@ -25,12 +26,16 @@ from pipeline.synthetic.raster import (
 from pipeline.synthetic.scenes import (
     SCENES,
     BendScene,
+    HTwistScene,
     LimbScene,
+    SwingScene,
     SyntheticScene,
     TouchingScene,
+    TurnScene,
     TwistScene,
     get_scene,
 )
+from pipeline.synthetic.tracks import SurfaceTracks, seed_grid, surface_tracks
 
 __all__ = [
     "SCENES",
@@ -38,17 +43,23 @@ __all__ = [
     "BendScene",
     "DatasetResult",
     "Fragments",
+    "HTwistScene",
     "LimbScene",
+    "SurfaceTracks",
+    "SwingScene",
     "SyntheticError",
     "SyntheticScene",
     "TouchingScene",
+    "TurnScene",
     "TwistScene",
     "composite_on_white",
     "get_scene",
     "rasterize",
     "rasterize_reference",
     "render_mesh",
+    "seed_grid",
     "shade",
+    "surface_tracks",
     "view_cameras",
     "write_dataset",
 ]

@@ -217,6 +217,71 @@ def split_ring_xy(
     )
 
 
+def capped_tube(
+    centres: np.ndarray,
+    normals: np.ndarray,
+    half_widths: np.ndarray,
+    n_around: int,
+    n_cap: int,
+    *,
+    exponent: float = 2.0,
+) -> TubeMesh:
+    """A tube along a polyline centreline [n, 3], closed by half-ellipsoid caps at both ends.
+
+    ``normals`` [n, 3] give the direction of the section's first axis (made orthogonal to
+    the centreline's tangent here); the second axis is tangent x normal. ``half_widths``
+    [n, 2] scale the unit ``superellipse_section(n_around, exponent)`` along them. Each cap
+    is as long as the mean half-width of its end ring; its poles sit on the end tangents.
+    ``s`` is the arc length along caps + centreline, normalised to [0, 1].
+    """
+    centres = np.asarray(centres, dtype=np.float64)
+    n = centres.shape[0]
+    if centres.ndim != 2 or centres.shape[1] != 3 or n < 2:
+        raise SyntheticError(f"centres must have shape (n >= 2, 3), got {centres.shape}")
+    if n_cap < 2:
+        raise SyntheticError(f"need n_cap >= 2, got {n_cap}")
+    for name, arr, shape in (("normals", normals, (n, 3)), ("half_widths", half_widths, (n, 2))):
+        if np.shape(arr) != shape:
+            raise SyntheticError(f"{name} must have shape {shape}, got {np.shape(arr)}")
+    tangents = np.gradient(centres, axis=0)
+    tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
+    nrm = normals - np.einsum("ij,ij->i", normals, tangents)[:, None] * tangents
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    binormals = np.cross(tangents, nrm)
+    hw = np.asarray(half_widths, dtype=np.float64)
+
+    theta = 0.5 * math.pi * np.arange(1, n_cap) / n_cap  # (0, pi/2), poles excluded
+    len0, len1 = float(hw[0].mean()), float(hw[-1].mean())
+    t0, t1 = -tangents[0], tangents[-1]  # outward at the ends
+    rev = theta[::-1]
+    cap0 = centres[0] + len0 * np.sin(rev)[:, None] * t0
+    cap1 = centres[-1] + len1 * np.sin(theta)[:, None] * t1
+    all_centres = np.concatenate([cap0, centres, cap1], 0)
+    k = n_cap - 1
+    all_normals = np.concatenate([np.repeat(nrm[:1], k, 0), nrm, np.repeat(nrm[-1:], k, 0)], 0)
+    all_binormals = np.concatenate(
+        [np.repeat(binormals[:1], k, 0), binormals, np.repeat(binormals[-1:], k, 0)], 0
+    )
+    all_hw = np.concatenate(
+        [hw[:1] * np.cos(rev)[:, None], hw, hw[-1:] * np.cos(theta)[:, None]], 0
+    )
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
+    total = len0 + arc[-1] + len1
+    cap_s0 = len0 * (1 - np.sin(rev))
+    cap_s1 = len0 + arc[-1] + len1 * np.sin(theta)
+    ring_s = np.concatenate([cap_s0, len0 + arc, cap_s1]) / total
+    return sweep_tube(
+        all_centres,
+        all_normals,
+        all_binormals,
+        all_hw,
+        superellipse_section(n_around, exponent),
+        centres[0] + len0 * t0,
+        centres[-1] + len1 * t1,
+        ring_s,
+    )
+
+
 def hsv_to_rgb(h: np.ndarray, s: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Vectorised HSV -> RGB, all in [0, 1] (hue wraps). Returns [..., 3]."""
     h = np.mod(h, 1.0) * 6.0

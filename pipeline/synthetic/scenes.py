@@ -1,4 +1,4 @@
-"""Procedural 4D scenes with known motion: bend, limb, twist, touching.
+"""Procedural 4D scenes with known motion: bend, limb, twist, touching, swing, turn, htwist.
 
 Each scene is a closed, outward-wound tube mesh (fixed topology) inside a sphere of radius
 0.5 at frame 0, plus an analytic deformation field. The field is given by its local rigid
@@ -7,8 +7,11 @@ part: for a rest-pose point p and normalised time tau in [0, 1] it returns (R, t
 rest vertices (evaluated in float64, returned as float32), so ``transform_at`` and
 ``verts_at`` agree by construction and tau = 0 is the rest pose.
 
-All motion lies in the XY plane (or about the Y axis for the twist), so the reference
-camera (azimuth 0, on +Z) sees it. The seed only changes colours (hue, band phase) and
+The first four scenes move in the image plane of the reference camera (azimuth 0, on +Z):
+in the XY plane, or about the Y axis for the twist. The last three move out of it: the
+``swing`` legs swing towards and away from the camera (one passes in front of the other),
+``turn`` turns rigidly about the vertical Y axis, and ``htwist`` twists about the
+horizontal X axis. The seed only changes colours (hue, band phase) and
 the motion amplitude by at most +-5 %; the same seed gives identical output.
 """
 
@@ -29,11 +32,12 @@ from pipeline.synthetic.errors import SyntheticError
 from pipeline.synthetic.primitives import (
     TubeMesh,
     banded_colors,
+    capped_tube,
     capsule_along_y,
     split_ring_xy,
 )
 
-SCENES: tuple[str, ...] = ("bend", "limb", "twist", "touching")
+SCENES: tuple[str, ...] = ("bend", "limb", "twist", "touching", "swing", "turn", "htwist")
 
 
 def ease(tau: float) -> float:
@@ -64,6 +68,26 @@ def rot_y(angle: np.ndarray) -> np.ndarray:
     R[..., 2, 0], R[..., 2, 2] = -s, c
     R[..., 1, 1] = 1.0
     return R
+
+
+def rot_x(angle: np.ndarray) -> np.ndarray:
+    """Rotations about +X (right-handed), [M] -> [M, 3, 3]."""
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros(angle.shape + (3, 3))
+    R[..., 1, 1], R[..., 1, 2] = c, -s
+    R[..., 2, 1], R[..., 2, 2] = s, c
+    R[..., 0, 0] = 1.0
+    return R
+
+
+def rot_axis(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotations about the unit ``axis`` (3,) by ``angle`` [M] (Rodrigues) -> [M, 3, 3]."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    Kx = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    angle = np.asarray(angle, dtype=np.float64)
+    s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
+    return np.eye(3) + s * Kx + (1.0 - c) * (Kx @ Kx)
 
 
 def _check_tau(tau: float) -> float:
@@ -352,8 +376,179 @@ class TouchingScene(SyntheticScene):
         return R, h - np.einsum("mij,mj->mi", R, h)
 
 
+class SwingScene(SyntheticScene):
+    """Two legs hanging from a common top ("∩" tube), swinging towards and away from the camera.
+
+    One closed tube: the left leg (x = -leg_x) runs up from its foot, a half-circle bridge of
+    radius ``leg_x`` joins it to the right leg (x = +leg_x), which runs down to its foot. Each
+    leg below ``hip_y - blend`` swings rigidly about a horizontal axis through its hip point
+    (+-leg_x, hip_y, 0); the angle is blended in with a smoothstep over |y - hip_y| < blend,
+    and the bridge above stays fixed. Angles: left +A sin(2 pi tau), right -A sin(2 pi tau),
+    A = 40 deg x amplitude. The swing axis is the X axis turned by ``axis_tilt_deg`` about Y,
+    so the feet move mostly in +-Z (towards / away from the camera) and also in x: at
+    tau = 0.25 they move towards each other and the right leg (in front) hides part of the
+    left one in the reference view; at tau = 0.75 they move apart. The legs never touch.
+    """
+
+    name = "swing"
+    summary = "two legs swing towards / away from the camera; one passes in front of the other"
+    _salt = 5
+    radius = 0.08  # leg tube radius
+    leg_x = 0.12  # leg centrelines at x = +-leg_x (inner gap 2 * (leg_x - radius) = 0.08)
+    top_y = 0.10  # the legs' straight part ends here; the bridge (half circle) is above
+    foot_y = -0.30  # centre of the foot hemisphere
+    hip_y = 0.0
+    blend = 0.1
+    max_swing_deg = 40.0
+    axis_tilt_deg = 30.0
+
+    def _build(self):
+        n_leg, n_arc = 34, 30
+        y_leg = np.linspace(self.foot_y, self.top_y, n_leg)
+        psi = np.linspace(0.0, math.pi, n_arc + 2)[1:-1]  # 0: left leg top, pi: right leg top
+        zeros = np.zeros(n_leg)
+        left = np.stack([np.full(n_leg, -self.leg_x), y_leg, zeros], 1)
+        arc = np.stack(
+            [-self.leg_x * np.cos(psi), self.top_y + self.leg_x * np.sin(psi), 0 * psi], 1
+        )
+        right = np.stack([np.full(n_leg, self.leg_x), y_leg[::-1], zeros], 1)
+        centres = np.concatenate([left, arc, right], 0)
+        normals = np.concatenate(
+            [
+                np.tile([-1.0, 0.0, 0.0], (n_leg, 1)),
+                np.stack([-np.cos(psi), np.sin(psi), 0 * psi], 1),
+                np.tile([1.0, 0.0, 0.0], (n_leg, 1)),
+            ],
+            0,
+        )
+        hw = np.full((centres.shape[0], 2), self.radius)
+        tube = capped_tube(centres, normals, hw, 28, 7)
+        return tube, self._colors(tube, hue_span=0.7, n_bands=16, n_sectors=6)
+
+    def _landmarks(self, tube):
+        return {"foot_left": tube.first_pole, "foot_right": tube.last_pole}
+
+    @property
+    def axis(self) -> np.ndarray:
+        """Unit swing axis (both legs): +X turned by -axis_tilt_deg about +Y."""
+        b = math.radians(self.axis_tilt_deg)
+        return np.array([math.cos(b), 0.0, math.sin(b)])
+
+    def hip(self, side: int) -> np.ndarray:
+        """Pivot of the right (side = +1) or left (side = -1) leg."""
+        return np.array([side * self.leg_x, self.hip_y, 0.0])
+
+    def leg_angles(self, tau: float) -> tuple[float, float]:
+        """Swing angles (left, right) in radians about ``axis`` (right-handed)."""
+        a = math.radians(self.max_swing_deg) * self.amplitude * math.sin(2 * math.pi * tau)
+        return a, -a
+
+    def _field(self, p, tau):
+        w = smoothstep((self.hip_y + self.blend - p[:, 1]) / (2 * self.blend))
+        left, right = self.leg_angles(tau)
+        right_side = p[:, 0] >= 0
+        R = rot_axis(self.axis, np.where(right_side, right, left) * w)
+        h = np.where(right_side[:, None], self.hip(+1)[None], self.hip(-1)[None])
+        return R, h - np.einsum("mij,mj->mi", R, h)
+
+
+class TurnScene(SyntheticScene):
+    """An asymmetric bent, tapered tube turning rigidly about the vertical Y axis.
+
+    The centreline rises along Y, leans towards +X and curls towards the camera (+Z) near the
+    top; the elliptical cross-section tapers upwards. The body is nowhere rotationally
+    symmetric about Y, so its silhouette and visible texture change as it turns by
+    ``turn_angle(tau)`` = 60 deg x amplitude x sin(2 pi tau) about the Y axis through the
+    origin (R the same everywhere, t = 0), exposing sides the first frame hid.
+    """
+
+    name = "turn"
+    summary = "rigid turn about the vertical axis (+-60 deg): hidden sides come into view"
+    _salt = 6
+    max_turn_deg = 60.0
+
+    def centreline(self, u: np.ndarray) -> np.ndarray:
+        """Rest centreline at u in [-1, 1] (bottom to top), [n, 3]."""
+        u = np.asarray(u, dtype=np.float64)
+        return np.stack([0.06 * u, 0.32 * u, 0.14 * ((u + 1) / 2) ** 3 - 0.04], -1)
+
+    def _build(self):
+        u = np.linspace(-1.0, 1.0, 80)
+        centres = self.centreline(u)
+        taper = 1.0 - 0.35 * (u + 1) / 2
+        hw = np.stack([0.13 * taper, 0.085 * taper], 1)
+        normals = np.tile([1.0, 0.0, 0.0], (u.shape[0], 1))
+        tube = capped_tube(centres, normals, hw, 32, 8, exponent=2.5)
+        return tube, self._colors(tube, hue_span=0.6, n_bands=10, n_sectors=8)
+
+    def turn_angle(self, tau: float) -> float:
+        """Rotation angle about +Y in radians (positive: the front turns towards +X)."""
+        tau = _check_tau(tau)
+        return math.radians(self.max_turn_deg) * self.amplitude * math.sin(2 * math.pi * tau)
+
+    def _field(self, p, tau):
+        R = np.broadcast_to(rot_y(np.array(self.turn_angle(tau))), (p.shape[0], 3, 3))
+        return R.copy(), np.zeros_like(p)
+
+
+class HTwistScene(SyntheticScene):
+    """The twist bar lying along X, twisting about the horizontal X axis by up to 180 deg.
+
+    A flat rounded bar (half-widths 0.16 in Y x 0.07 in Z, so it faces the camera at rest,
+    superellipse exponent 4; body x in [-half_length, half_length] plus caps). The left end
+    (x <= -half_length) stays fixed; the angle about +X grows linearly along the body to
+    ``max_twist`` x ease(tau) at the right end (pi x amplitude), the caps turning rigidly
+    with their ends. The wide faces turn away from the camera: the motion leaves the image
+    plane.
+    """
+
+    name = "htwist"
+    summary = "twist about the horizontal X axis (180 deg): the faces turn away from the camera"
+    _salt = 7
+    half_y = 0.16
+    half_z = 0.07
+    half_length = 0.36
+    cap_length = 0.07
+
+    def _build(self):
+        t = capsule_along_y(
+            self.half_length, self.cap_length, self.half_y, self.half_z, 40, 56, 6, exponent=4.0
+        )
+        # turn the capsule by -90 deg about Z: (x, y, z) -> (y, -x, z); its axis becomes X
+        # (first pole at -X) and its wide side Y
+        v = np.stack([t.verts[:, 1], -t.verts[:, 0], t.verts[:, 2]], 1)
+        tube = TubeMesh(v, t.faces, t.s, t.phi, t.first_pole, t.last_pole)
+        return tube, self._colors(tube, hue_span=0.6, n_bands=9, n_sectors=8)
+
+    def _landmarks(self, tube):
+        return {"left": tube.first_pole, "right": tube.last_pole}
+
+    @property
+    def max_twist(self) -> float:
+        return math.pi * self.amplitude
+
+    def twist_angle(self, x: np.ndarray | float, tau: float) -> np.ndarray:
+        """Rotation angle about +X at rest position x and time tau."""
+        u = np.clip(
+            (np.asarray(x, dtype=np.float64) + self.half_length) / (2 * self.half_length), 0, 1
+        )
+        return self.max_twist * ease(_check_tau(tau)) * u
+
+    def _field(self, p, tau):
+        return rot_x(self.twist_angle(p[:, 0], tau)), np.zeros_like(p)
+
+
 _REGISTRY: dict[str, type[SyntheticScene]] = {
-    cls.name: cls for cls in (BendScene, LimbScene, TwistScene, TouchingScene)
+    cls.name: cls
+    for cls in (
+        BendScene,
+        LimbScene,
+        TwistScene,
+        TouchingScene,
+        SwingScene,
+        TurnScene,
+        HTwistScene,
+    )
 }
 
 

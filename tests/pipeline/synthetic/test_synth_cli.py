@@ -139,7 +139,11 @@ def test_npz_writer_is_deterministic_and_loadable(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["nope"], "invalid choice: 'nope' (choose from 'bend', 'limb', 'twist', 'touching')"),
+        (
+            ["nope"],
+            "invalid choice: 'nope' (choose from 'bend', 'limb', 'twist', 'touching', "
+            "'swing', 'turn', 'htwist')",
+        ),
         (["twist", "--frames", "0"], "argument --frames: expected a positive integer, got 0"),
         (["twist", "--res", "63"], "argument --res: expected an even side length"),
         (["twist", "--fps", "-1"], "argument --fps: expected a number in (0, 1000]"),
@@ -170,5 +174,8 @@ def test_help_explains_options_and_layout(capsys):
         "gt_meshes.npz",
         "cameras.json",
         "touching",
+        "swing",
+        "turn",
+        "htwist",
     ]:
         assert word in text

@@ -16,10 +16,13 @@ from pipeline.conventions import frame_times
 from pipeline.synthetic import (
     SCENES,
     BendScene,
+    HTwistScene,
     LimbScene,
+    SwingScene,
     SyntheticError,
     SyntheticScene,
     TouchingScene,
+    TurnScene,
     TwistScene,
     get_scene,
 )
@@ -44,7 +47,7 @@ def scene(request) -> SyntheticScene:
 
 
 def test_scene_names_match_cli():
-    assert SCENES == ("bend", "limb", "twist", "touching")
+    assert SCENES == ("bend", "limb", "twist", "touching", "swing", "turn", "htwist")
     assert SCENE_NAMES == SCENES
 
 
@@ -98,19 +101,21 @@ def test_frames_follow_tau(scene):
 
 
 def test_motion_is_visible_in_the_image_plane(scene):
-    d = scene.verts_at(1.0) - scene.rest_mesh.verts
-    assert d[:, :2].norm(dim=1).max() > 0.12  # XY: the reference camera's image plane
-    mid = scene.verts_at(0.5) - scene.rest_mesh.verts
-    assert mid.norm(dim=1).max() > 0.05
+    # the largest displacement over the sampled times (swing and turn are back at rest at
+    # tau = 1, their peaks are at tau = 0.25 and 0.75)
+    d = [scene.verts_at(tau) - scene.rest_mesh.verts for tau in TAUS[1:]]
+    assert max(float(x[:, :2].norm(dim=1).max()) for x in d) > 0.12  # XY: the image plane
+    assert sum(float(x.norm(dim=1).max()) > 0.05 for x in d) >= 2  # not a one-frame blip
 
 
-def test_deformation_does_not_fold(scene):
+@pytest.mark.parametrize("tau", [0.25, 0.75, 1.0])
+def test_deformation_does_not_fold(scene, tau):
     """det of the field's Jacobian (central differences) stays well above 0 at vertices."""
     p = scene.rest_mesh.verts[::7].to(torch.float64)
     h = 1e-3
 
     def f(q):
-        R, t = scene.transform_at(q, 1.0)
+        R, t = scene.transform_at(q, tau)
         return (torch.einsum("mij,mj->mi", R.double(), q) + t.double()).double()
 
     J = torch.stack(
@@ -281,3 +286,144 @@ def test_bad_arguments_are_named():
         get_scene("bend", seed=-1)
     with pytest.raises(SyntheticError, match="n_frames"):
         sc.frames(0)
+
+
+def _deformed(sc: SyntheticScene, p: np.ndarray, tau: float) -> np.ndarray:
+    R, t = sc._field(p, tau)
+    return np.einsum("mij,mj->mi", R, p) + t
+
+
+def test_swing_legs_move_in_depth_rigidly_and_never_touch():
+    sc = get_scene("swing", seed=0)
+    assert isinstance(sc, SwingScene)
+    rest = sc.rest_mesh.verts.numpy().astype(np.float64)
+    fl, fr = sc.landmarks["foot_left"], sc.landmarks["foot_right"]
+    assert rest[fl, 0] < 0 < rest[fr, 0] and rest[fl, 1] == rest[fr, 1] == rest[:, 1].min()
+    a = math.radians(40) * sc.amplitude
+    assert sc.leg_angles(0.25) == pytest.approx((a, -a))
+    assert sc.leg_angles(0.0) == (0.0, -0.0)
+    # the feet swing towards / away from the camera (+Z is towards it), in opposite phase
+    peak, back = sc.verts_at(0.25).numpy(), sc.verts_at(0.75).numpy()
+    assert peak[fr, 2] > 0.15 and peak[fl, 2] < -0.15
+    assert back[fr, 2] < -0.15 and back[fl, 2] > 0.15
+    # ... and towards each other in x at tau = 0.25 (apart at 0.75)
+    assert peak[fr, 0] - peak[fl, 0] < 0.1 < 0.24 - 1e-6 <= rest[fr, 0] - rest[fl, 0]
+    assert back[fr, 0] - back[fl, 0] > 0.35
+    # the bridge above the blend zone is fixed; each lower leg moves rigidly about its hip
+    top = rest[:, 1] >= sc.hip_y + sc.blend
+    np.testing.assert_array_equal(peak[top], rest[top].astype(np.float32))
+    for side, angle in ((-1, a), (+1, -a)):
+        leg = (rest[:, 1] < sc.hip_y - sc.blend) & (np.sign(rest[:, 0]) == side)
+        assert leg.sum() > 500
+        k = sc.axis
+        Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        R = np.eye(3) + math.sin(angle) * Kx + (1 - math.cos(angle)) * Kx @ Kx
+        expect = (rest[leg] - sc.hip(side)) @ R.T + sc.hip(side)
+        np.testing.assert_allclose(peak[leg], expect, atol=2e-6)
+    # the swing axis is horizontal, turned 25..35 deg about Y from X
+    assert sc.axis[1] == 0 and 25 <= math.degrees(math.acos(sc.axis[0])) <= 35
+    # the legs never intersect: the deformed leg axes stay > 2 radius apart at every time
+    # (the rest surfaces lie within ``radius`` of their axes and the lower legs are rigid),
+    # and the mesh vertices of one leg stay outside the other
+    ys = np.linspace(sc.foot_y, sc.top_y, 300)
+    axis_l = np.stack([np.full_like(ys, -sc.leg_x), ys, 0 * ys], 1)
+    axis_r = axis_l * [-1, 1, 1]
+    leg_l = (rest[:, 0] < 0) & (rest[:, 1] < sc.top_y)
+    leg_r = (rest[:, 0] > 0) & (rest[:, 1] < sc.top_y)
+    worst = np.inf
+    for tau in np.linspace(0, 1, 81):
+        al, ar = _deformed(sc, axis_l, tau), _deformed(sc, axis_r, tau)
+        worst = min(worst, np.linalg.norm(al[:, None] - ar[None], axis=2).min())
+        v = _deformed(sc, rest, tau)
+        assert np.linalg.norm(v[leg_l][::3, None] - ar[None], axis=2).min() > sc.radius + 0.03
+        assert np.linalg.norm(v[leg_r][::3, None] - al[None], axis=2).min() > sc.radius + 0.03
+    assert worst > 2 * sc.radius + 0.03
+
+
+def test_swing_front_leg_hides_the_back_leg_in_the_reference_view():
+    from pipeline.conventions import reference_camera
+    from pipeline.synthetic import rasterize
+
+    sc = get_scene("swing", seed=0)
+    cam = reference_camera(128)
+    rest = sc.rest_mesh.verts.numpy()
+    f = sc.rest_mesh.faces.numpy()
+    low = sc.hip_y - sc.blend
+    left_faces = np.flatnonzero((rest[f, 0] < 0).all(1) & (rest[f, 1] < low).all(1))
+    right_faces = np.flatnonzero((rest[f, 0] > 0).all(1) & (rest[f, 1] < low).all(1))
+    counts = []
+    for tau in (0.0, 0.25, 0.75):
+        v = sc.verts_at(tau).numpy()
+        full = rasterize(v, f, cam, 1).face_id
+        alone = rasterize(v, f[left_faces], cam, 1).face_id >= 0  # the left lower leg only
+        hidden = alone & np.isin(full, right_faces)
+        counts.append(int(hidden.sum()))
+    assert counts[0] == 0 and counts[2] == 0
+    assert counts[1] > 80  # at tau = 0.25 the right leg passes in front of the left one
+
+
+def test_turn_is_rigid_about_the_vertical_axis_and_changes_the_silhouette():
+    from pipeline.conventions import reference_camera
+    from pipeline.synthetic import rasterize
+
+    sc = get_scene("turn", seed=0)
+    assert isinstance(sc, TurnScene)
+    rest = sc.rest_mesh.verts.numpy().astype(np.float64)
+    a = sc.turn_angle(0.25)
+    assert a == pytest.approx(math.radians(60) * sc.amplitude)
+    assert sc.turn_angle(0.75) == pytest.approx(-a) and sc.turn_angle(1.0) == pytest.approx(0)
+    sub = rest[::25]
+    for tau in (0.25, 0.6, 0.75):
+        moved = sc.verts_at(tau).numpy().astype(np.float64)
+        R, t = sc.transform_at(sc.rest_mesh.verts, tau)
+        assert t.abs().max() == 0
+        b = sc.turn_angle(tau)
+        Ry = np.array([[math.cos(b), 0, math.sin(b)], [0, 1, 0], [-math.sin(b), 0, math.cos(b)]])
+        np.testing.assert_allclose(R.numpy(), np.broadcast_to(Ry, R.shape), atol=1e-6)
+        np.testing.assert_allclose(moved, rest @ Ry.T, atol=2e-6)
+        dm = np.linalg.norm(moved[::25][:, None] - moved[::25][None], axis=2)
+        np.testing.assert_allclose(dm, np.linalg.norm(sub[:, None] - sub[None], axis=2), atol=3e-6)
+        np.testing.assert_allclose(moved[:, 1], rest[:, 1], atol=1e-6)
+    # not rotationally symmetric about Y: the silhouette changes as it turns
+    cam = reference_camera(128)
+    f = sc.rest_mesh.faces.numpy()
+    masks = [rasterize(sc.verts_at(tau), f, cam, 1).face_id >= 0 for tau in (0.0, 0.25, 0.75)]
+    for m in masks[1:]:
+        assert (masks[0] & m).sum() / (masks[0] | m).sum() < 0.85
+    # the radius about Y varies around the body (asymmetric cross-sections off the axis)
+    ring = np.abs(rest[:, 1]) < 0.01
+    r = np.hypot(rest[ring, 0], rest[ring, 2])
+    assert r.max() - r.min() > 0.05
+
+
+def test_htwist_left_end_fixed_right_end_turned_about_x():
+    sc = get_scene("htwist", seed=0)
+    assert isinstance(sc, HTwistScene)
+    rest = sc.rest_mesh.verts.numpy().astype(np.float64)
+    ext = rest.max(0)
+    assert ext[0] == pytest.approx(sc.half_length + sc.cap_length, abs=1e-6)
+    assert ext[1] == pytest.approx(sc.half_y, abs=1e-6) and ext[2] == pytest.approx(sc.half_z)
+    assert rest[sc.landmarks["left"], 0] < 0 < rest[sc.landmarks["right"], 0]
+    left = rest[:, 0] <= -sc.half_length + 1e-6
+    right_ring = np.abs(rest[:, 0] - sc.half_length) < 1e-6
+    assert right_ring.sum() == 40
+    assert math.radians(170) < sc.max_twist < math.radians(190)
+    for tau in (0.25, 0.5, 1.0):
+        moved = sc.verts_at(tau).numpy().astype(np.float64)
+        np.testing.assert_array_equal(moved[left], rest[left].astype(np.float32))
+        np.testing.assert_allclose(moved[:, 0], rest[:, 0], atol=1e-6)  # slices stay put
+        np.testing.assert_allclose(
+            np.linalg.norm(moved[:, 1:], axis=1), np.linalg.norm(rest[:, 1:], axis=1), atol=1e-6
+        )
+        expect = sc.max_twist * ease_(tau)
+        assert float(sc.twist_angle(sc.half_length, tau)) == pytest.approx(expect)
+        a0 = np.arctan2(rest[right_ring, 2], rest[right_ring, 1])
+        a1 = np.arctan2(moved[right_ring, 2], moved[right_ring, 1])
+        assert np.abs(np.exp(1j * (a1 - a0)) - np.exp(1j * expect)).max() < 1e-5
+    # out of the image plane: the wide faces turn towards -Z (away from / edge-on to the camera)
+    mid = sc.verts_at(0.5).numpy()
+    assert np.abs(mid[:, 2] - rest[:, 2]).max() > 0.12
+
+
+def ease_(tau: float) -> float:
+    return 0.5 - 0.5 * math.cos(math.pi * tau)

@@ -17,8 +17,15 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from api_schema.errors import ErrorBody
 
-StageName = Literal["preprocess", "coarse", "refine", "dynamic", "export"]
-STAGE_NAMES: tuple[StageName, ...] = ("preprocess", "coarse", "refine", "dynamic", "export")
+StageName = Literal["preprocess", "coarse", "refine", "tracks", "dynamic", "export"]
+STAGE_NAMES: tuple[StageName, ...] = (
+    "preprocess",
+    "coarse",
+    "refine",
+    "tracks",
+    "dynamic",
+    "export",
+)
 
 
 class JobState(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do

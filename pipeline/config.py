@@ -15,8 +15,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 PresetName = Literal["preview", "paper"]
-StageName = Literal["preprocess", "coarse", "refine", "dynamic", "export"]
-STAGES: tuple[StageName, ...] = ("preprocess", "coarse", "refine", "dynamic", "export")
+StageName = Literal["preprocess", "coarse", "refine", "tracks", "dynamic", "export"]
+STAGES: tuple[StageName, ...] = ("preprocess", "coarse", "refine", "tracks", "dynamic", "export")
 
 
 class _Section(BaseModel):
@@ -94,6 +94,38 @@ class RefineConfig(_Section):
     backend: Literal["auto", "cpu", "reference", "cuda"] = Field(
         "auto", description="renderer backend"
     )
+
+
+class TracksConfig(_Section):
+    """2D point tracks from the video (docs/tracks.md): dense OpenCV flow chained into long
+    tracks on the object, each seed lifted to the refined surface point it sees."""
+
+    method: Literal["dis", "dis_medium", "rlof", "deepflow", "farneback"] = Field(
+        "dis",
+        description="dense flow: DIS with fine settings (default, most accurate measured), "
+        "DIS MEDIUM preset, RLOF, DeepFlow (slow) or Farneback",
+    )
+    image: Literal["auto", "chroma", "gray"] = Field(
+        "auto",
+        description="what the flow sees: chroma (normalised chromaticity, blind to shading), "
+        "gray, or auto (chroma when the object has colour texture, else gray)",
+    )
+    stride: int = Field(4, ge=1, le=64, description="seed grid spacing in working pixels")
+    erode_px: int = Field(2, ge=0, le=32, description="seeds keep this far inside the mask")
+    fb_abs: float = Field(1.0, gt=0, description="forward-backward check threshold (px)")
+    fb_rel: float = Field(0.05, ge=0, description="plus this fraction of the step's motion")
+    anchor: bool = Field(True, description="drift correction: match each frame to the seed frame")
+    anchor_max_px: float = Field(
+        3.0, gt=0, description="largest drift correction accepted from the direct match (px)"
+    )
+    boundary: float = Field(
+        0.2,
+        ge=0,
+        description="stop a track where the flow's squared gradient exceeds 0.01 |flow|^2 + "
+        "this (a motion boundary: an occluding edge; 0 = off)",
+    )
+    reseed: bool = Field(True, description="start new tracks where the mask has none")
+    max_tracks: int = Field(20_000, ge=1, le=1_000_000, description="cap on tracks")
 
 
 class DynamicConfig(_Section):
@@ -188,6 +220,32 @@ class DynamicConfig(_Section):
         "(mean squared, in object radii; not in the paper, paper preset 0): a prior for the "
         "direction a single view cannot see while SDS guidance is off (0 = off)",
     )
+    tracks: bool = Field(
+        True,
+        description="use the 2D track loss (ablation switch; not in the paper, paper preset off)",
+    )
+    w_track: float = Field(
+        2e4,
+        ge=0,
+        description="weight of the track loss: Huber reprojection error of each lifted surface "
+        "point against its track, in units of the image side, confidence-weighted mean over "
+        "visible points (independent of image size and track count)",
+    )
+    track_huber_px: float = Field(
+        1.0, gt=0, description="Huber threshold of the track loss, in pixels at 256 px"
+    )
+    track_depth_tol: float = Field(
+        0.05,
+        gt=0,
+        description="a tracked point counts as visible when its depth is at most the rendered "
+        "depth at its pixel plus this many object radii",
+    )
+    w_strain: float = Field(
+        0.0,
+        ge=0,
+        description="weight of an edge-strain penalty: mean squared relative change of the "
+        "mesh's edge lengths (0 = off); pushes foreshortening towards turning, not shrinking",
+    )
     normal_consistency: bool = Field(True, description="use normal consistency (ablation)")
     w_normal: float = Field(10.0, ge=0, description="normal-consistency weight (paper 10)")
     normal_edge_ref: float = Field(
@@ -241,6 +299,7 @@ class PipelineConfig(_Section):
     preprocess: PreprocessConfig = PreprocessConfig()
     coarse: CoarseConfig = CoarseConfig()
     refine: RefineConfig = RefineConfig()
+    tracks: TracksConfig = TracksConfig()
     dynamic: DynamicConfig = DynamicConfig()
     export: ExportConfig = ExportConfig()
 
@@ -312,6 +371,8 @@ _PAPER: dict[str, Any] = {
     "dynamic.lr_final_factor": 1.0,  # the paper states one rate and no schedule
     "dynamic.time_warmup": 0.0,  # no curriculum in the paper
     "dynamic.w_depth": 0.0,  # not in the paper (its SDS constrains depth)
+    "dynamic.tracks": False,  # not in the paper
+    "dynamic.w_strain": 0.0,
 }
 
 

@@ -21,6 +21,7 @@ DEFAULT_STAGE_TIMEOUTS: dict[str, int] = {
     "preprocess": 900,
     "coarse": 1800,
     "refine": 4 * 3600,
+    "tracks": 1800,
     "dynamic": 8 * 3600,
     "export": 1800,
 }

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-STAGE_ORDER = ("preprocess", "coarse", "refine", "dynamic", "export")
+STAGE_ORDER = ("preprocess", "coarse", "refine", "tracks", "dynamic", "export")
 CODE_VERSION = "stub-1"
 
 

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 # Literal copies (so `dm4d --help` does not import torch); a test checks they match config.
-STAGE_NAMES = ("preprocess", "coarse", "refine", "dynamic", "export")
+STAGE_NAMES = ("preprocess", "coarse", "refine", "tracks", "dynamic", "export")
 PRESET_NAMES = ("preview", "paper")
 
 _DESCRIPTION = """\

@@ -58,6 +58,7 @@ from pipeline.geometry.mesh_ops import unique_edges
 from pipeline.losses.arap import ArapWeights, arap_energy, arap_weights
 from pipeline.losses.image import mask_iou, mask_l2, psnr, rgb_l2
 from pipeline.losses.mesh_reg import face_pairs, normal_consistency
+from pipeline.losses.tracks import depth_visible, edge_strain, surface_points, track_loss
 from pipeline.render import render
 from pipeline.stages.artifacts import (
     PreprocessResult,
@@ -78,6 +79,7 @@ from pipeline.stages.context import (
 )
 from pipeline.stages.errors import GuidanceUnavailable, PipelineError
 from pipeline.stages.refine import resolve_device
+from pipeline.stages.tracks import TracksResult
 from pipeline.structures import DeformationGraph, Gaussians, SurfaceGaussians, TriMesh
 
 log = logging.getLogger(__name__)
@@ -100,6 +102,7 @@ class DynamicStageError(PipelineError):
 class Inputs:
     preprocess: PreprocessResult
     refine: RefineResult
+    tracks: TracksResult
 
 
 @dataclass(frozen=True)
@@ -218,6 +221,8 @@ class RestModel:
         mean_edge = float((self.verts[e[:, 0]] - self.verts[e[:, 1]]).norm(dim=-1).mean())
         self.mean_edge = mean_edge
         self.nc_scale = (cfg.normal_edge_ref / mean_edge) ** 2 if mean_edge > 0 else 1.0
+        self.edges = e.to(device)
+        self.rest_edge_len = (self.verts[e[:, 0]] - self.verts[e[:, 1]]).norm(dim=-1)
 
     @property
     def n_gaussians(self) -> int:
@@ -267,10 +272,31 @@ def sample_frames(rng: np.random.Generator, window: int, k: int) -> np.ndarray:
     return np.sort(rng.choice(window, size=k, replace=False))
 
 
+class _TrackTargets:
+    """The lifted tracks as tensors at the training resolution."""
+
+    def __init__(self, tracks: TracksResult, rest: RestModel, res: int, device) -> None:
+        keep = np.nonzero(tracks.lifted)[0]
+        self.n = len(keep)
+        self.tri = rest.faces[torch.as_tensor(tracks.face[keep], device=device)]  # [M, 3]
+        self.bary = torch.as_tensor(tracks.bary[keep], dtype=torch.float32, device=device)
+        scale = res / float(tracks.resolution)
+        self.xy = torch.as_tensor(tracks.xy[:, keep] * scale, dtype=torch.float32, device=device)
+        w = tracks.confidence[:, keep] * tracks.visible[:, keep]
+        self.weight = torch.as_tensor(w, dtype=torch.float32, device=device)  # [T, M]
+
+
 class _Objective:
     """The loss of one step: sampled reference frames + geometric regularisers."""
 
-    def __init__(self, rest: RestModel, pre: PreprocessResult, cfg: DynamicConfig, device):
+    def __init__(
+        self,
+        rest: RestModel,
+        pre: PreprocessResult,
+        cfg: DynamicConfig,
+        device,
+        tracks: TracksResult | None = None,
+    ):
         from pipeline.conventions import reference_camera
 
         self.rest = rest
@@ -284,6 +310,34 @@ class _Objective:
         fwd = -self.camera.position / np.linalg.norm(self.camera.position)
         self.view_axis = torch.as_tensor(fwd, dtype=torch.float32, device=device)
         self.radius = float(pre.record.object_radius)
+        self.res = res
+        self.viewmat = torch.as_tensor(self.camera.viewmat, dtype=torch.float32, device=device)
+        self.K = torch.as_tensor(self.camera.K, dtype=torch.float32, device=device)
+        self.tracks: _TrackTargets | None = None
+        if cfg.tracks and cfg.w_track > 0 and tracks is not None and tracks.lifted.any():
+            if tracks.xy.shape[0] != pre.frames.n_frames:
+                raise DynamicStageError(
+                    f"the tracks cover {tracks.xy.shape[0]} frames, the video "
+                    f"{pre.frames.n_frames}; re-run the tracks stage"
+                )
+            self.tracks = _TrackTargets(tracks, rest, res, device)
+
+    def track_term(self, sk: SkinnedVertices, idx: np.ndarray, outs: list) -> Tensor:
+        """The track loss of the sampled frames (``pipeline.losses.tracks``)."""
+        from pipeline.conventions.cameras import project_points
+
+        tt = self.tracks
+        assert tt is not None
+        pts = surface_points(sk.verts, tt.tri, tt.bary)  # [F, M, 3]
+        uv, z = project_points(pts, self.viewmat, self.K)
+        sel = torch.as_tensor(idx, dtype=torch.long, device=uv.device)
+        w = tt.weight[sel].clone()
+        tol = self.cfg.track_depth_tol * self.radius
+        for j, out in enumerate(outs):
+            depth = out.expected_depth.detach()[..., 0]
+            alpha = out.alpha.detach()[..., 0]
+            w[j] = w[j] * depth_visible(uv[j].detach(), z[j].detach(), depth, alpha, tol)
+        return track_loss(uv, tt.xy[sel], w, float(self.res), self.cfg.track_huber_px)
 
     def __call__(self, net: DeformationNetwork, idx: np.ndarray):
         cfg, rest = self.cfg, self.rest
@@ -292,11 +346,13 @@ class _Objective:
         refs: list[Tensor] = []
         masks: list[Tensor] = []
         rgbs: list[Tensor] = []
+        outs = []
         for j, i in enumerate(idx.tolist()):
             out = render(rest.frame_gaussians(dg, j), self.camera, WHITE, backend=cfg.backend)
             refs.append(rgb_l2(out.rgb, self.target_rgb[i]))
             masks.append(mask_l2(out.alpha, self.target_mask[i]))
             rgbs.append(out.rgb)
+            outs.append(out)
         terms: dict[str, Tensor] = {
             "ref": torch.stack(refs).mean(),
             "mask": torch.stack(masks).mean(),
@@ -309,6 +365,12 @@ class _Objective:
             nc = [normal_consistency(sk.verts[j], rest.faces, rest.pairs) for j in range(len(idx))]
             terms["normal"] = torch.stack(nc).mean() * rest.nc_scale
             total = total + cfg.w_normal * terms["normal"]
+        if self.tracks is not None:
+            terms["track"] = self.track_term(sk, idx, outs)
+            total = total + cfg.w_track * terms["track"]
+        if cfg.w_strain > 0:
+            terms["strain"] = edge_strain(sk.verts, rest.edges, rest.rest_edge_len)
+            total = total + cfg.w_strain * terms["strain"]
         if cfg.w_depth > 0:
             dz = (sk.verts - rest.verts) @ self.view_axis  # [F, V]
             terms["depth"] = (dz * dz).mean() / self.radius**2
@@ -354,7 +416,9 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
     how = "cached" if cached else f"{graph_s:.1f} s"
     ctx.log(f"graph: {len(graph.node_vertex)} nodes, k={cfg.k}, {graph.metric} ({how})")
     rest = RestModel(ref, graph, cfg, device)
-    objective = _Objective(rest, pre, cfg, device)
+    objective = _Objective(rest, pre, cfg, device, inputs.tracks)
+    if objective.tracks is not None:
+        ctx.log(f"track loss on {objective.tracks.n} lifted tracks")
     T = pre.frames.n_frames
 
     torch.manual_seed(config.seed)  # Ψ's trunk initialisation
@@ -407,6 +471,7 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
     net.eval()
     result = _final_result(net, rest, ref, pre, device)
     metrics = _evaluate(result, rest, pre, cfg, ctx.stage_dir)
+    metrics["track_error_px"] = _track_errors(result, inputs.tracks, pre)
     metrics.update(
         {
             "steps": total,
@@ -531,6 +596,23 @@ def _evaluate(
         "max_vertex_motion": float(np.linalg.norm(result.verts - result.verts[:1], axis=-1).max()),
         "finite": finite,
     }
+
+
+def _track_errors(result: DynamicResult, tracks: TracksResult, pre: PreprocessResult) -> list:
+    """Per frame, the median distance (working pixels) between the result's surface points
+    and the lifted tracks the tracker flags visible (None where there are none)."""
+    from pipeline.conventions.cameras import project_points
+
+    keep = np.nonzero(tracks.lifted)[0]
+    if len(keep) == 0 or tracks.xy.shape[0] != result.n_frames:
+        return []
+    tri = result.rest_mesh.faces.numpy()[tracks.face[keep]]
+    pts = (result.verts[:, tri] * tracks.bary[keep][None, :, :, None]).sum(-2)
+    uv, _ = project_points(torch.from_numpy(pts), pre.camera.viewmat, pre.camera.K)
+    scale = pre.record.resolution / float(tracks.resolution)
+    err = np.linalg.norm(uv.numpy() - tracks.xy[:, keep] * scale, axis=-1)
+    vis = tracks.visible[:, keep]
+    return [float(np.median(err[t][vis[t]])) if vis[t].any() else None for t in range(len(err))]
 
 
 # -- artifacts ----------------------------------------------------------------------------

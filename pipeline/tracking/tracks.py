@@ -58,6 +58,7 @@ class TrackParams:
     anchor_max_px: float = 3.0
     reseed: bool = True
     sigma_px: float = 1.0  # confidence scale
+    boundary: float = 0.2  # motion-boundary threshold (px²/px²; 0 = off), see _motion_boundary
     max_tracks: int = 50_000
 
     def __post_init__(self) -> None:
@@ -109,6 +110,22 @@ def seed_points(mask: np.ndarray, stride: int, erode_px: int = 0) -> np.ndarray:
     off = stride // 2
     ys, xs = np.nonzero(inside[off::stride, off::stride])
     return np.stack([xs * stride + off + 0.5, ys * stride + off + 0.5], 1).astype(np.float64)
+
+
+def _motion_boundary(flow: np.ndarray, thresh: float) -> np.ndarray:
+    """Where the flow changes fast: ‖∇u‖² + ‖∇v‖² > 0.01 ‖F‖² + ``thresh`` (the test of
+    Sundaram, Brox and Keutzer, ECCV 2010, whose constant 0.002 also stops tracks on smoothly
+    rotating surfaces; 0.2 keeps those and still stops at occluding edges, where the flow
+    jumps by pixels within a pixel or two). A point there is about to be covered by, or to
+    slide off, a part that moves differently, and its flow mixes the two."""
+    import cv2
+
+    g = 0.0
+    for c in range(2):
+        gx = cv2.Sobel(flow[..., c], cv2.CV_32F, 1, 0, ksize=1)
+        gy = cv2.Sobel(flow[..., c], cv2.CV_32F, 0, 1, ksize=1)
+        g = g + gx * gx + gy * gy
+    return g > 0.01 * (flow * flow).sum(-1) + thresh
 
 
 def _inside(mask_e: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -204,6 +221,9 @@ def track_points(
         back = sample_bilinear(bwd, q) if len(q) else np.zeros((0, 2))
         fb = np.linalg.norm(d + back, axis=1)
         ok = (fb <= p.fb_abs + p.fb_rel * np.linalg.norm(d, axis=1)) & _inside(mask_e[t + 1], q)
+        if p.boundary > 0 and len(pos):
+            edge = _motion_boundary(fwd, p.boundary).astype(np.float32)
+            ok &= sample_bilinear(edge, pos) < 0.5
         err = fb.copy()
 
         if p.anchor and len(alive):

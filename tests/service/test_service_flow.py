@@ -109,6 +109,7 @@ def test_upload_events_succeeded_download(stack: Stack, videos: dict[str, Path])
         "preprocess",
         "coarse",
         "refine",
+        "tracks",
         "dynamic",
         "export",
     ]

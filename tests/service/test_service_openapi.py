@@ -110,7 +110,7 @@ def test_insecure_settings_are_refused_outside_development() -> None:
         ServiceSettings(mode="development", api_keys=["alice:sha256:abc"])
     ok = ServiceSettings(mode="production", api_keys=[f"alice:sha256:{hash_key(KEY)}", "b" * 20])
     assert [k.owner for k in ok.parsed_keys()] == ["alice", f"key-{hash_key('b' * 20)[:8]}"]
-    assert dev().stages == ["preprocess", "coarse", "refine", "dynamic", "export"]
+    assert dev().stages == ["preprocess", "coarse", "refine", "tracks", "dynamic", "export"]
 
 
 def test_settings_from_environment(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -36,7 +36,7 @@ def test_real_pipeline_first_stages(
 
 @pytest.mark.slow
 def test_real_pipeline_to_usd(redis_url: str, tmp_path: Path, videos: dict[str, Path]) -> None:
-    stages = available(("preprocess", "coarse", "refine", "dynamic", "export"))
+    stages = available(("preprocess", "coarse", "refine", "tracks", "dynamic", "export"))
     run_pipeline_job(redis_url, tmp_path, videos, stages, timeout_s=1200)
 
 

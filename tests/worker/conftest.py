@@ -44,7 +44,7 @@ def make_job(
     rec = JobRecord(
         id=jid,
         owner="alice",
-        stages=stages or ["preprocess", "coarse", "refine", "dynamic", "export"],
+        stages=stages or ["preprocess", "coarse", "refine", "tracks", "dynamic", "export"],
         options=JobOptions(**options),  # type: ignore[arg-type]
         input=InputInfo(
             filename="clip.mp4", size_bytes=3, kind="video", frames=4, width=8, height=8

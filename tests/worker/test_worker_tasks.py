@@ -23,7 +23,7 @@ from worker.stages import build_config
 from worker.store import WorkerStore
 from worker.tasks import StageTask, handle_failure
 
-STAGES = ["preprocess", "coarse", "refine", "dynamic", "export"]
+STAGES = ["preprocess", "coarse", "refine", "tracks", "dynamic", "export"]
 
 
 def events(store: WorkerStore, jid: str) -> list[Any]:

@@ -59,6 +59,7 @@ def main() -> int:
     ap.add_argument("--job", type=Path, required=True, help="twist job finished up to refine")
     ap.add_argument("--data", type=Path, required=True, help="its dm4d synth folder")
     ap.add_argument("--frames", default="3,6,9,12", help="pipeline frame indices")
+    ap.add_argument("--scene", default="twist", help="the synthetic scene of DATA")
     ap.add_argument("--steps", type=int, default=200, help="Adam steps of the free fits")
     ap.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate of the free fits")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -72,6 +73,7 @@ def main() -> int:
     from pipeline.render import render
     from pipeline.stages import dynamic as dyn
     from pipeline.stages import preprocess, refine
+    from pipeline.stages import tracks as tracks_stage
     from pipeline.stages.dynamic_eval import GroundTruth, chamfer
     from pipeline.synthetic import get_scene
 
@@ -82,14 +84,17 @@ def main() -> int:
     ref = refine.load(args.job / "refine")
     truth = GroundTruth.load(args.data)
     wm = truth.world_map(pre.record)
-    scene = get_scene("twist")
+    scene = get_scene(args.scene)
+    tracks = None
+    if (args.job / "tracks" / "tracks.npz").is_file():
+        tracks = tracks_stage.load(args.job / "tracks")
     with tempfile.TemporaryDirectory() as tmp:
         graph, _ = dyn.build_or_load_graph(
             ref.mesh, dyn.graph_config(cfg, config.seed), Path(tmp) / "graph.npz"
         )
     dev = torch.device("cpu")
     rest = dyn.RestModel(ref, graph, cfg, dev)
-    objective = dyn._Objective(rest, pre, cfg, dev)
+    objective = dyn._Objective(rest, pre, cfg, dev, tracks)
     g = graph.node_positions.double().numpy()
     n_nodes = g.shape[0]
     faces = rest.faces.numpy()
@@ -142,7 +147,7 @@ def main() -> int:
         src = int(pre.record.frame_indices[frame])
         return {
             "loss": float(loss),
-            **{k: float(terms[k]) for k in ("ref", "mask", "arap") if k in terms},
+            **{k: float(terms[k]) for k in ("ref", "mask", "arap", "track") if k in terms},
             "psnr": float(psnr(out.rgb, objective.target_rgb[frame])),
             "chamfer": chamfer(wm.to_source(v), faces, truth.verts[src], truth.faces),
             "top_turn_deg": _top_turn_deg(rest_v, v),
@@ -161,7 +166,7 @@ def main() -> int:
     rows = []
     print(
         f"{'frame':>5} {'start':>11} {'loss':>8} {'ref':>9} {'mask':>9} {'arap':>8} "
-        f"{'PSNR':>6} {'Chamfer':>8} {'top turn':>8}"
+        f"{'track':>9} {'PSNR':>6} {'Chamfer':>8} {'top turn':>8}"
     )
     for frame in [int(f) for f in args.frames.split(",") if f.strip()]:
         tau = float(objective.times[frame])
@@ -180,7 +185,8 @@ def main() -> int:
             rows.append(row)
             print(
                 f"{frame:>5} {name:>11} {row['loss']:8.3f} {row['ref']:9.6f} "
-                f"{row['mask']:9.6f} {row.get('arap', 0.0):8.5f} {row['psnr']:6.2f} "
+                f"{row['mask']:9.6f} {row.get('arap', 0.0):8.5f} {row.get('track', 0.0):9.2e} "
+                f"{row['psnr']:6.2f} "
                 f"{row['chamfer']:8.4f} {row['top_turn_deg']:8.1f}",
                 flush=True,
             )

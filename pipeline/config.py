@@ -119,12 +119,15 @@ class TracksConfig(_Section):
         3.0, gt=0, description="largest drift correction accepted from the direct match (px)"
     )
     boundary: float = Field(
-        0.2,
+        1.0,
         ge=0,
         description="stop a track where the flow's squared gradient exceeds 0.01 |flow|^2 + "
         "this (a motion boundary: an occluding edge; 0 = off)",
     )
     reseed: bool = Field(True, description="start new tracks where the mask has none")
+    revive: bool = Field(
+        True, description="re-find lost reference tracks by direct reference-to-frame matches"
+    )
     max_tracks: int = Field(20_000, ge=1, le=1_000_000, description="cap on tracks")
 
 
@@ -239,6 +242,20 @@ class DynamicConfig(_Section):
         gt=0,
         description="a tracked point counts as visible when its depth is at most the rendered "
         "depth at its pixel plus this many object radii",
+    )
+    rest_depth: bool = Field(
+        True,
+        description="learn the rest shape's depth along the reference camera's rays (one "
+        "offset per node, blended to the vertices; frame 0 looks the same): the static "
+        "depth is a guess from the silhouette, and the motion in the tracks corrects it",
+    )
+    lr_rest_depth: float = Field(
+        1e-3, gt=0, le=1, description="Adam learning rate of the rest-depth offsets (world units)"
+    )
+    w_rest_depth: float = Field(
+        1.0,
+        ge=0,
+        description="penalty on the rest-depth offsets: mean squared offset in object radii",
     )
     w_strain: float = Field(
         0.0,
@@ -372,6 +389,7 @@ _PAPER: dict[str, Any] = {
     "dynamic.time_warmup": 0.0,  # no curriculum in the paper
     "dynamic.w_depth": 0.0,  # not in the paper (its SDS constrains depth)
     "dynamic.tracks": False,  # not in the paper
+    "dynamic.rest_depth": False,  # not in the paper
     "dynamic.w_strain": 0.0,
 }
 

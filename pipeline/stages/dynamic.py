@@ -223,6 +223,46 @@ class RestModel:
         self.nc_scale = (cfg.normal_edge_ref / mean_edge) ** 2 if mean_edge > 0 else 1.0
         self.edges = e.to(device)
         self.rest_edge_len = (self.verts[e[:, 0]] - self.verts[e[:, 1]]).norm(dim=-1)
+        # Rest depth along the reference rays (``DynamicConfig.rest_depth``): one offset per
+        # node, blended to the vertices with the graph weights, each vertex moving along
+        # the ray from the reference camera through it, so frame 0 looks the same.
+        self.rest_depth: torch.nn.Parameter | None = None
+        if cfg.rest_depth:
+            from pipeline.conventions import reference_camera
+
+            centre = torch.as_tensor(
+                reference_camera(64).position, dtype=torch.float32, device=device
+            )
+            ray = self.verts - centre
+            self.rays = ray / ray.norm(dim=-1, keepdim=True)
+            self.rest_depth = torch.nn.Parameter(
+                torch.zeros(self.graph.node_positions.shape[0], device=device)
+            )
+
+    def rest_shape(self) -> tuple[Float[Tensor, "V 3"], DeformationGraph]:
+        """The rest vertices and graph, with the learned depth offsets applied."""
+        if self.rest_depth is None:
+            return self.verts, self.graph
+        g = self.graph
+        dv = (g.weights * self.rest_depth[g.neighbors]).sum(-1)
+        v = self.verts + dv[:, None] * self.rays
+        moved = DeformationGraph(
+            node_positions=v[g.node_vertex],
+            node_vertex=g.node_vertex,
+            neighbors=g.neighbors,
+            weights=g.weights,
+            metric=g.metric,
+        )
+        return v, moved
+
+    def arap_at(self, rest_verts: Tensor) -> ArapWeights | None:
+        """The ARAP rest data for ``rest_verts`` (same cotangent weights)."""
+        if self.arap is None or self.rest_depth is None:
+            return self.arap
+        i, j = self.arap.edges[:, 0], self.arap.edges[:, 1]
+        d = rest_verts[i] - rest_verts[j]
+        norm = 2.0 * (self.arap.weights * (d * d).sum(-1)).sum()
+        return dataclasses.replace(self.arap, rest_edges=d, normaliser=norm)
 
     @property
     def n_gaussians(self) -> int:
@@ -231,8 +271,9 @@ class RestModel:
     def deform(
         self, net: DeformationNetwork, taus: Float[Tensor, " T"]
     ) -> tuple[SkinnedVertices, DeformedGaussians]:
-        tf = net(self.graph.node_positions, taus)
-        sk = skin(self.verts, self.graph, tf, self.mode)
+        tf = net(self.graph.node_positions, taus)  # Ψ sees the refined node positions
+        verts, graph = self.rest_shape()
+        sk = skin(verts, graph, tf, self.mode)
         g = self.rest_gaussians
         dg = deform_surface_gaussians(
             sk, self.faces, self.face_index, self.barycentrics, g.quats_wxyz, g.scales
@@ -358,8 +399,10 @@ class _Objective:
             "mask": torch.stack(masks).mean(),
         }
         total = cfg.w_ref * terms["ref"] + cfg.w_mask * terms["mask"]
-        if rest.arap is not None:
-            terms["arap"] = arap_energy(rest.arap, sk.verts, sk.rotation_matrices()).mean()
+        rest_v, _ = rest.rest_shape()
+        arap = rest.arap_at(rest_v)
+        if arap is not None:
+            terms["arap"] = arap_energy(arap, sk.verts, sk.rotation_matrices()).mean()
             total = total + cfg.w_arap * terms["arap"]
         if cfg.normal_consistency and cfg.w_normal > 0:
             nc = [normal_consistency(sk.verts[j], rest.faces, rest.pairs) for j in range(len(idx))]
@@ -369,12 +412,18 @@ class _Objective:
             terms["track"] = self.track_term(sk, idx, outs)
             total = total + cfg.w_track * terms["track"]
         if cfg.w_strain > 0:
-            terms["strain"] = edge_strain(sk.verts, rest.edges, rest.rest_edge_len)
+            e = rest.edges
+            rest_len = (rest_v[e[:, 0]] - rest_v[e[:, 1]]).norm(dim=-1)
+            terms["strain"] = edge_strain(sk.verts, e, rest_len)
             total = total + cfg.w_strain * terms["strain"]
         if cfg.w_depth > 0:
-            dz = (sk.verts - rest.verts) @ self.view_axis  # [F, V]
+            dz = (sk.verts - rest_v) @ self.view_axis  # [F, V]
             terms["depth"] = (dz * dz).mean() / self.radius**2
             total = total + cfg.w_depth * terms["depth"]
+        if rest.rest_depth is not None:
+            dv = rest_v - rest.verts
+            terms["rest_depth"] = (dv * dv).sum(-1).mean() / self.radius**2
+            total = total + cfg.w_rest_depth * terms["rest_depth"]
         if cfg.skinning == "hybrid":
             terms["eta"] = sk.eta.detach().mean()  # reported, not a loss
         return total, terms, rgbs[0]
@@ -423,11 +472,18 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
 
     torch.manual_seed(config.seed)  # Ψ's trunk initialisation
     net = DeformationNetwork(network_config(cfg)).to(device)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    groups: list[dict] = [{"params": list(net.parameters()), "lr": cfg.lr, "base": cfg.lr}]
+    if rest.rest_depth is not None:
+        groups.append({"params": [rest.rest_depth], "lr": cfg.lr_rest_depth,
+                       "base": cfg.lr_rest_depth})  # fmt: skip
+    opt = torch.optim.Adam(groups)
     start = 0
     state = ctx.load_checkpoint()
     if state is not None:
         net.load_state_dict(state["net"])
+        if rest.rest_depth is not None and "rest_depth" in state:
+            with torch.no_grad():
+                rest.rest_depth.copy_(state["rest_depth"])
         opt.load_state_dict(state["optim"])
         restore_rng_state(state["rng"], np_rng, torch_gen)
         start = int(state["step"])
@@ -437,6 +493,9 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
             {
                 "step": step,
                 "net": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+                "rest_depth": None
+                if rest.rest_depth is None
+                else rest.rest_depth.detach().cpu().clone(),
                 "optim": opt.state_dict(),
                 "rng": rng_state(np_rng, torch_gen),
             }
@@ -450,7 +509,7 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
             save(step)
             raise StageInterrupted(ctx.stage, step)
         for group in opt.param_groups:
-            group["lr"] = cfg.lr * lr_factor(step, total, cfg.lr_final_factor)
+            group["lr"] = group["base"] * lr_factor(step, total, cfg.lr_final_factor)
         idx = sample_frames(np_rng, frame_window(step, total, T, cfg), cfg.frames_per_step)
         opt.zero_grad(set_to_none=True)
         loss, terms, rgb = objective(net, idx)
@@ -532,8 +591,9 @@ def _final_result(
     cat = {k: np.concatenate(v).astype(np.float32) for k, v in parts.items()}
     g = rest.rest_gaussians
     mesh = ref.mesh
+    rest_v = rest.rest_shape()[0].detach().cpu().float()
     return DynamicResult(
-        rest_mesh=TriMesh(mesh.verts.float(), mesh.faces.long(), mesh.vert_colors),
+        rest_mesh=TriMesh(rest_v, mesh.faces.long(), mesh.vert_colors),
         gaussians=ref.gaussians,
         times=times,
         fps=float(pre.frames.fps),

@@ -85,6 +85,7 @@ def track_params(cfg: TracksConfig) -> TrackParams:
         anchor_max_px=cfg.anchor_max_px,
         boundary=cfg.boundary,
         reseed=cfg.reseed,
+        revive=cfg.revive,
         max_tracks=cfg.max_tracks,
     )
 

@@ -19,7 +19,11 @@ For frames I_0..I_{T-1} with foreground masks:
 4. **Re-seeding** (``reseed``): after each frame, grid cells of the eroded mask with no
    live track get new tracks starting there (``start`` = that frame); they are chained the
    same way (anchored to their own seed frame).
-5. **Confidence** per track and frame: exp(−½ (e/``sigma_px``)²) with e the larger of the
+5. **Revival** (``revive``): from the third frame on, reference tracks that were lost are
+   looked for again by a direct reference -> frame match (dense flow, forward-backward
+   checked, inside the mask, off motion boundaries): a part that turned away and came back,
+   or an occluder that moved on, gives its points back.
+6. **Confidence** per track and frame: exp(−½ (e/``sigma_px``)²) with e the larger of the
    step's forward-backward error and the chained-vs-direct disagreement; 0 where not visible.
 
 Positions use the pixel-centre convention (pixel (i, j) covers [j, j+1) x [i, i+1), centre
@@ -57,8 +61,9 @@ class TrackParams:
     anchor: bool = True  # drift correction against the seed frame
     anchor_max_px: float = 3.0
     reseed: bool = True
+    revive: bool = True  # re-find lost reference tracks by direct reference -> frame matches
     sigma_px: float = 1.0  # confidence scale
-    boundary: float = 0.2  # motion-boundary threshold (px²/px²; 0 = off), see _motion_boundary
+    boundary: float = 1.0  # motion-boundary threshold (px²/px²; 0 = off), see _motion_boundary
     max_tracks: int = 50_000
 
     def __post_init__(self) -> None:
@@ -115,7 +120,7 @@ def seed_points(mask: np.ndarray, stride: int, erode_px: int = 0) -> np.ndarray:
 def _motion_boundary(flow: np.ndarray, thresh: float) -> np.ndarray:
     """Where the flow changes fast: ‖∇u‖² + ‖∇v‖² > 0.01 ‖F‖² + ``thresh`` (the test of
     Sundaram, Brox and Keutzer, ECCV 2010, whose constant 0.002 also stops tracks on smoothly
-    rotating surfaces; 0.2 keeps those and still stops at occluding edges, where the flow
+    rotating surfaces; 1.0 keeps most of those and still stops at occluding edges, where the flow
     jumps by pixels within a pixel or two). A point there is about to be covered by, or to
     slide off, a part that moves differently, and its flow mixes the two."""
     import cv2
@@ -126,6 +131,20 @@ def _motion_boundary(flow: np.ndarray, thresh: float) -> np.ndarray:
         gy = cv2.Sobel(flow[..., c], cv2.CV_32F, 0, 1, ksize=1)
         g = g + gx * gx + gy * gy
     return g > 0.01 * (flow * flow).sum(-1) + thresh
+
+
+def _ncc(a: np.ndarray, pa: np.ndarray, b: np.ndarray, pb: np.ndarray, r: int = 3) -> np.ndarray:
+    """Normalised cross-correlation of (2r+1)² patches of images ``a`` at ``pa`` and ``b`` at
+    ``pb`` (bilinear samples), one value per point; 0 for flat patches."""
+    oy, ox = np.mgrid[-r : r + 1, -r : r + 1]
+    off = np.stack([ox.ravel(), oy.ravel()], 1).astype(np.float64)  # [P, 2]
+    n = len(pa)
+    sa = sample_bilinear(a, (pa[:, None] + off[None]).reshape(-1, 2)).reshape(n, -1)
+    sb = sample_bilinear(b, (pb[:, None] + off[None]).reshape(-1, 2)).reshape(n, -1)
+    sa = sa - sa.mean(1, keepdims=True)
+    sb = sb - sb.mean(1, keepdims=True)
+    den = np.sqrt((sa * sa).sum(1) * (sb * sb).sum(1))
+    return np.where(den > 1e-6, (sa * sb).sum(1) / np.maximum(den, 1e-6), 0.0)
 
 
 def _inside(mask_e: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -203,7 +222,38 @@ def track_points(
             start.append(frame)
         return ids
 
+    from pipeline.tracking.flow import flow_image
+
+    chan = [flow_image(x, image).astype(np.float32) for x in rgb] if p.revive else []
+
+    def revive(frame: int, alive: np.ndarray) -> np.ndarray:
+        """Lost reference tracks found again in ``frame`` by a direct match from the
+        reference frame (a part that turned away and back, an occluder that moved on):
+        forward-backward consistent, inside the mask, off motion boundaries."""
+        live = set(alive.tolist())
+        lost = np.array([i for i in ref_ids if i not in live], np.int64)
+        if len(lost) == 0:
+            return lost
+        direct = flow(ref_frame, frame)
+        back = flow(frame, ref_frame)
+        s = seeds[lost - ref_ids[0]]
+        d = sample_bilinear(direct, s)
+        q = s + d
+        fb = np.linalg.norm(d + sample_bilinear(back, q), axis=1)
+        good = (fb <= 0.5 * p.fb_abs) & _inside(mask_e[frame], q)
+        good &= _ncc(chan[ref_frame], s, chan[frame], q) >= 0.8
+        if p.boundary > 0:
+            edge = _motion_boundary(direct, p.boundary).astype(np.float32)
+            good &= sample_bilinear(edge, s) < 0.5
+        for k in np.nonzero(good)[0]:
+            i = int(lost[k])
+            xy_cols[i][frame] = q[k]
+            vis_cols[i][frame] = True
+            conf_cols[i][frame] = float(np.exp(-0.5 * (fb[k] / p.sigma_px) ** 2))
+        return lost[good]
+
     alive = new_tracks(ref_frame, seeds)
+    ref_ids = alive.copy()
     seed_xy = {int(i): seeds[k] for k, i in enumerate(alive)}  # track -> its seed pixel
     anchors: dict[int, _Anchor] = {ref_frame: _Anchor(ref_frame, H, W)} if p.anchor else {}
 
@@ -258,6 +308,9 @@ def track_points(
                 vis_cols[i][t + 1] = True
                 conf_cols[i][t + 1] = float(np.exp(-0.5 * (err[k] / p.sigma_px) ** 2))
         alive = alive[ok]
+
+        if p.revive and t + 1 - ref_frame >= 2:
+            alive = np.concatenate([alive, revive(t + 1, alive)]).astype(np.int64)
 
         if p.reseed and len(xy_cols) < p.max_tracks:
             cand = seed_points(masks[t + 1], p.stride, p.erode_px)

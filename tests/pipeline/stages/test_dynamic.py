@@ -42,7 +42,7 @@ SMALL = [
     "checkpoint_every=5",
 ]
 STEPS = 80
-STATIC = ("input", "input.json", "config.json", "preprocess", "coarse", "refine")
+STATIC = ("input", "input.json", "config.json", "preprocess", "coarse", "refine", "tracks")
 
 
 def _cfg(*extra: str):

@@ -52,9 +52,9 @@ def test_all_stages_succeed_with_events_and_artifacts(
     assert [p for p in progress if p[0] == "refine"] == [("refine", s, 4) for s in (1, 2, 3, 4)]
     overall = [e.progress for e in evs if e.type == "progress"]
     assert overall == sorted(overall) and overall[-1] == 1.0
-    # progress of stage i of 5 at step s of n is (i + s/n) / 5
+    # progress of stage i of 6 at step s of n is (i + s/n) / 6
     first_dynamic = next(e for e in evs if e.type == "progress" and e.stage == "dynamic")
-    assert first_dynamic.progress == pytest.approx((3 + 1 / 5) / 5)
+    assert first_dynamic.progress == pytest.approx((4 + 1 / 5) / 6)
     arts = sorted(e.artifact.name for e in evs if e.type == "artifact")
     assert arts == sorted([f"{s}/{s}.json" for s in STAGES] + ["export/result.usdc"])
     stored = store.r.hgetall(store.keys.artifacts(rec.id))

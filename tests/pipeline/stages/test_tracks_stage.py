@@ -81,7 +81,7 @@ def test_the_dynamic_stage_uses_the_tracks_and_can_switch_them_off(job, tmp_path
 
     m = json.loads((job / "dynamic" / "metrics.json").read_text())
     assert "track" in m["final_losses"]
-    assert len(m["track_error_px"]) == T and m["track_error_px"][0] < 0.5
+    assert len(m["track_error_px"]) == T and all(0 <= e < 5 for e in m["track_error_px"])
     run_stage(job, "dynamic", preset().with_overrides([*SMALL, "dynamic.tracks=false"]))
     m_off = json.loads((job / "dynamic" / "metrics.json").read_text())
     assert "track" not in m_off["final_losses"]

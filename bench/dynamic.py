@@ -49,9 +49,12 @@ Targets (preview preset, 256²), printed as met / NOT met after the table; the e
   PSNR and IoU differences default − tracks_off, time ratio) is always printed at the end;
   ``--compare rows.json`` prints it again for rows written earlier, without running.
 
-Variants: default (hybrid skinning, heat geodesics, ARAP + normal consistency, depth prior,
-tracks, strain term), tracks_off (dynamic.tracks=false), strain_off (dynamic.w_strain=0),
-lbs, dqs, euclidean, arap_off, nc_off (Table 2 of the paper), depth_off (w_depth = 0).
+Variants: default (the preview preset: hybrid skinning, heat geodesics, ARAP + normal
+consistency, track loss, edge strain), tracks_off (dynamic.tracks=false), strain_off
+(dynamic.w_strain=0), rest_depth (learn the rest depth along the reference rays), arap5
+(w_arap = 5), before_tracks (the preview preset as it was before the track loss: no tracks,
+no strain, depth prior 30, w_ref 5000, w_arap 5), lbs, dqs, euclidean, arap_off, nc_off
+(Table 2 of the paper), depth_off (w_depth = 0).
 Default variants: default, tracks_off.
 
     .venv/bin/python bench/dynamic.py [--json PATH] [--scenes bend,twist]
@@ -83,6 +86,17 @@ VARIANTS: dict[str, list[str]] = {
     "arap_off": ["dynamic.arap=off"],
     "nc_off": ["dynamic.normal_consistency=off"],
     "depth_off": ["dynamic.w_depth=0"],  # without the depth prior (not in the paper)
+    "rest_depth": ["dynamic.rest_depth=true"],  # learn the rest depth along the rays
+    "arap5": ["dynamic.w_arap=5"],  # the paper's ARAP weight range instead of 50
+    # the preview preset before tracks (issue 5's settings): no tracks, no strain, the
+    # depth-motion prior at 30, the paper's RGB weight and ARAP 5
+    "before_tracks": [
+        "dynamic.tracks=false",
+        "dynamic.w_strain=0",
+        "dynamic.w_depth=30",
+        "dynamic.w_ref=5000",
+        "dynamic.w_arap=5",
+    ],
 }
 DEFAULT_VARIANTS = ("default", "tracks_off")
 QUICK = ["dynamic.steps=60", "refine.steps=60", "coarse.target_faces=1500"]

@@ -208,27 +208,37 @@ class DynamicConfig(_Section):
     guidance: Literal["none", "zero123"] = Field(
         "none", description="SDS guidance on novel views (none = off; zero123 not built yet)"
     )
-    w_ref: float = Field(5000.0, ge=0, description="reference RGB L2 weight (paper 5000)")
+    w_ref: float = Field(
+        1000.0,
+        ge=0,
+        description="reference RGB L2 weight (paper 5000; the preview lowers it so the tracks "
+        "and rigidity, not the colours of sides the reference never saw, decide a turn)",
+    )
     w_mask: float = Field(500.0, ge=0, description="reference mask L2 weight (paper 500)")
     w_sds: float = Field(0.1, ge=0, description="SDS weight when guidance is on (paper 0.1)")
     arap: bool = Field(True, description="use the ARAP term (ablation switch)")
-    w_arap: float = Field(5.0, ge=0, description="ARAP weight (paper: 1-10 by motion amplitude)")
+    w_arap: float = Field(
+        50.0,
+        ge=0,
+        description="ARAP weight (paper: 1-10 by motion amplitude; the preview's 50 makes "
+        "foreshortening a turn rather than a squeeze, see docs/tracks.md)",
+    )
     arap_cotangent: Literal["clamped", "intrinsic_delaunay"] = Field(
         "clamped", description="rest-pose cotangent weights of the ARAP term"
     )
     w_depth: float = Field(
-        30.0,
+        0.0,
         ge=0,
         description="weight of a penalty on vertex motion along the reference view axis "
-        "(mean squared, in object radii; not in the paper, paper preset 0): a prior for the "
-        "direction a single view cannot see while SDS guidance is off (0 = off)",
+        "(mean squared, in object radii; not in the paper, 0 in both presets): a prior for "
+        "the direction a single view cannot see; it fights every turn (0 = off)",
     )
     tracks: bool = Field(
         True,
         description="use the 2D track loss (ablation switch; not in the paper, paper preset off)",
     )
     w_track: float = Field(
-        2e4,
+        2e5,
         ge=0,
         description="weight of the track loss: Huber reprojection error of each lifted surface "
         "point against its track, in units of the image side, confidence-weighted mean over "
@@ -244,7 +254,7 @@ class DynamicConfig(_Section):
         "depth at its pixel plus this many object radii",
     )
     rest_depth: bool = Field(
-        True,
+        False,
         description="learn the rest shape's depth along the reference camera's rays (one "
         "offset per node, blended to the vertices; frame 0 looks the same): the static "
         "depth is a guess from the silhouette, and the motion in the tracks corrects it",
@@ -258,10 +268,11 @@ class DynamicConfig(_Section):
         description="penalty on the rest-depth offsets: mean squared offset in object radii",
     )
     w_strain: float = Field(
-        0.0,
+        1000.0,
         ge=0,
         description="weight of an edge-strain penalty: mean squared relative change of the "
-        "mesh's edge lengths (0 = off); pushes foreshortening towards turning, not shrinking",
+        "mesh's edge lengths (0 = off, paper preset 0); pushes foreshortening towards "
+        "turning, not shrinking",
     )
     normal_consistency: bool = Field(True, description="use normal consistency (ablation)")
     w_normal: float = Field(10.0, ge=0, description="normal-consistency weight (paper 10)")
@@ -387,10 +398,10 @@ _PAPER: dict[str, Any] = {
     "dynamic.lr": 3.2e-4,
     "dynamic.lr_final_factor": 1.0,  # the paper states one rate and no schedule
     "dynamic.time_warmup": 0.0,  # no curriculum in the paper
-    "dynamic.w_depth": 0.0,  # not in the paper (its SDS constrains depth)
+    "dynamic.w_ref": 5000.0,
+    "dynamic.w_arap": 5.0,
     "dynamic.tracks": False,  # not in the paper
-    "dynamic.rest_depth": False,  # not in the paper
-    "dynamic.w_strain": 0.0,
+    "dynamic.w_strain": 0.0,  # not in the paper
 }
 
 

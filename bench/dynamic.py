@@ -50,11 +50,13 @@ Targets (preview preset, 256²), printed as met / NOT met after the table; the e
   ``--compare rows.json`` prints it again for rows written earlier, without running.
 
 Variants: default (the preview preset: hybrid skinning, heat geodesics, ARAP + normal
-consistency, track loss, edge strain), tracks_off (dynamic.tracks=false), strain_off
-(dynamic.w_strain=0), rest_depth (learn the rest depth along the reference rays), arap5
-(w_arap = 5), before_tracks (the preview preset as it was before the track loss: no tracks,
-no strain, depth prior 30, w_ref 5000, w_arap 5), lbs, dqs, euclidean, arap_off, nc_off
-(Table 2 of the paper), depth_off (w_depth = 0).
+consistency, track loss, edge strain, depth anchor), tracks_off (dynamic.tracks=false),
+strain_off (dynamic.w_strain=0), depth10 (a weak per-vertex depth-motion prior,
+w_depth = 10), depth_mean_off (no depth anchor, w_depth_mean = 0), rest_depth (learn the
+rest depth along the reference rays), arap5 (w_arap = 5), before_tracks (the preview preset
+as it was before the track loss: no tracks, no strain, no anchor, depth prior 30, w_ref
+5000, w_arap 5), lbs, dqs, euclidean, arap_off, nc_off (Table 2 of the paper), depth_off
+(w_depth = 0).
 Default variants: default, tracks_off.
 
     .venv/bin/python bench/dynamic.py [--json PATH] [--scenes bend,twist]
@@ -86,6 +88,7 @@ VARIANTS: dict[str, list[str]] = {
     "arap_off": ["dynamic.arap=off"],
     "nc_off": ["dynamic.normal_consistency=off"],
     "depth_off": ["dynamic.w_depth=0"],  # without the depth prior (not in the paper)
+    "depth10": ["dynamic.w_depth=10"],  # a weak depth-motion prior with the tracks
     "rest_depth": ["dynamic.rest_depth=true"],  # learn the rest depth along the rays
     "arap5": ["dynamic.w_arap=5"],  # the paper's ARAP weight range instead of 50
     # the preview preset before tracks (issue 5's settings): no tracks, no strain, the
@@ -96,7 +99,9 @@ VARIANTS: dict[str, list[str]] = {
         "dynamic.w_depth=30",
         "dynamic.w_ref=5000",
         "dynamic.w_arap=5",
+        "dynamic.w_depth_mean=0",
     ],
+    "depth_mean_off": ["dynamic.w_depth_mean=0"],
 }
 DEFAULT_VARIANTS = ("default", "tracks_off")
 QUICK = ["dynamic.steps=60", "refine.steps=60", "coarse.target_faces=1500"]

@@ -233,6 +233,14 @@ class DynamicConfig(_Section):
         "(mean squared, in object radii; not in the paper, 0 in both presets): a prior for "
         "the direction a single view cannot see; it fights every turn (0 = off)",
     )
+    w_depth_mean: float = Field(
+        100.0,
+        ge=0,
+        description="weight of a penalty on the mean vertex motion along the reference view "
+        "axis (squared, in object radii; not in the paper, paper preset 0): one view cannot "
+        "tell a whole object moving towards the camera from one growing, so this anchors the "
+        "object's depth while leaving its parts free to turn (0 = off)",
+    )
     tracks: bool = Field(
         True,
         description="use the 2D track loss (ablation switch; not in the paper, paper preset off)",
@@ -402,6 +410,7 @@ _PAPER: dict[str, Any] = {
     "dynamic.w_arap": 5.0,
     "dynamic.tracks": False,  # not in the paper
     "dynamic.w_strain": 0.0,  # not in the paper
+    "dynamic.w_depth_mean": 0.0,  # not in the paper
 }
 
 

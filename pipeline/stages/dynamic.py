@@ -416,10 +416,15 @@ class _Objective:
             rest_len = (rest_v[e[:, 0]] - rest_v[e[:, 1]]).norm(dim=-1)
             terms["strain"] = edge_strain(sk.verts, e, rest_len)
             total = total + cfg.w_strain * terms["strain"]
-        if cfg.w_depth > 0:
+        if cfg.w_depth > 0 or cfg.w_depth_mean > 0:
             dz = (sk.verts - rest_v) @ self.view_axis  # [F, V]
-            terms["depth"] = (dz * dz).mean() / self.radius**2
-            total = total + cfg.w_depth * terms["depth"]
+            if cfg.w_depth > 0:
+                terms["depth"] = (dz * dz).mean() / self.radius**2
+                total = total + cfg.w_depth * terms["depth"]
+            if cfg.w_depth_mean > 0:
+                mean_dz = dz.mean(-1)  # [F]: the whole object's drift along the view axis
+                terms["depth_mean"] = (mean_dz * mean_dz).mean() / self.radius**2
+                total = total + cfg.w_depth_mean * terms["depth_mean"]
         if rest.rest_depth is not None:
             dv = rest_v - rest.verts
             terms["rest_depth"] = (dv * dv).sum(-1).mean() / self.radius**2

@@ -214,7 +214,7 @@ def test_limits_cancel_retry_delete(stack: Stack, videos: dict[str, Path]) -> No
         assert hist["terminal"] and hist["items"][-1]["state"] == "canceled"
         q = redis.Redis.from_url(stack.redis_url)
         rq_ids = JobRecord.from_hash(s.r.hgetall(f"dm4d:job:{ids[0]}")).rq_ids  # type: ignore[arg-type]
-        assert len(rq_ids) == 5 and all(
+        assert len(rq_ids) == 6 and all(
             q.hget(f"rq:job:{rid}", "status") == b"canceled" for rid in rq_ids
         )
         assert post(c, videos["good"]).status_code == 201  # the slot is free again

@@ -101,7 +101,8 @@ def intervals_by_pid(rows: list[tuple[int, float, int]]) -> dict[int, tuple[floa
 def test_upload_events_succeeded_download(stack: Stack, videos: dict[str, Path]) -> None:
     stack.start_worker()
     job = create(stack, videos["good"], refine_steps=4, dynamic_steps=6)
-    assert job["state"] == "queued" and job["input"]["frames"] == 12
+    # the worker is already running, so it may have picked the job up before the reply
+    assert job["state"] in ("queued", "running") and job["input"]["frames"] == 12
     events = ws_events(stack, job["id"])  # live from the start until the server closes
     types = [e["type"] for e in events]
     assert events[-1]["type"] == "status" and events[-1]["state"] == "succeeded"

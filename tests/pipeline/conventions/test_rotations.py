@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -163,6 +163,10 @@ def test_dual_quaternion_of_rigid_transform_is_exact(q, t, p):
 @settings(max_examples=100, deadline=None)
 @given(q1=quat_arr, q2=quat_arr, t1=vec3, t2=vec3, w=st.floats(0.05, 0.95))
 def test_blending_q_and_minus_q_gives_the_same_result(q1, q2, t1, t2, w):
+    # two exactly orthogonal rotations (q1 · q2 = 0) lie on no common hemisphere: the sign
+    # of the blend is undefined there, so the property only holds away from it
+    d = float(np.dot(np.asarray(q1) / np.linalg.norm(q1), np.asarray(q2) / np.linalg.norm(q2)))
+    assume(abs(d) > 1e-3)
     a = dq_from_quat_t(quat_normalize(torch.tensor(q1)), torch.tensor(t1))
     b = dq_from_quat_t(quat_normalize(torch.tensor(q2)), torch.tensor(t2))
     weights = torch.tensor([w, 1 - w], dtype=torch.float64)

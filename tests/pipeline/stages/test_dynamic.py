@@ -39,6 +39,11 @@ SMALL = [
     "dynamic.time_freqs=2",
     "dynamic.frames_per_step=2",
     "dynamic.lr=0.005",
+    # the paper's loss weights: the preview's stiffer ones (ARAP 50, strain 1000, RGB 1000)
+    # need more than these 80 steps of a tiny net to show the learning this file checks
+    "dynamic.w_ref=5000",
+    "dynamic.w_arap=5",
+    "dynamic.w_strain=0",
     "checkpoint_every=5",
 ]
 STEPS = 80
@@ -225,7 +230,7 @@ def test_sigkill_during_dynamic_resumes_from_the_last_checkpoint(done_job, scene
     sink = CollectingSink()
     run_pipeline(scene / "ref_rgba", j, preset().with_overrides(sets), until="dynamic", sink=sink)
     skipped = {s for s, was_skipped, _ in sink.finished if was_skipped}
-    assert skipped == {"preprocess", "coarse", "refine"}
+    assert skipped == {"preprocess", "coarse", "refine", "tracks"}
     assert sink.started == [("dynamic", saved)]
     m = dynamic.load(j / "dynamic").metrics
     assert m["resumed_from_step"] == saved and m["steps"] == steps

@@ -35,6 +35,8 @@ job folder (DIR):
   coarse/                  mesh.npz, mesh.ply, metrics.json
   refine/                  mesh.npz, mesh.ply, surface_gaussians.npz, reference.png,
                            metrics.json (ref_psnr, ref_mask_iou)
+  tracks/                  tracks.npz (2D tracks, visibility, confidence, surface ties),
+                           metrics.json, overlay.png (docs/tracks.md)
   dynamic/                 result.npz (per-frame vertices, rotations, Gaussians),
                            graph.npz (deformation graph), net.pt, metrics.json,
                            ref_render/frame_NNNN.png (reference view, every frame)
@@ -44,6 +46,7 @@ job folder (DIR):
 settings (--set section.key=value, values parsed as JSON when they parse), e.g.:
   --set preprocess.n_frames=8 --set preprocess.resolution=128
   --set coarse.target_faces=2000 --set refine.steps=100 --set checkpoint_every=20
+  --set dynamic.tracks=false (no track loss) --set tracks.stride=6
   see all of them with --print-config.
 
 exit codes: 0 done, 2 bad input or settings (one line on stderr: "error [code]: ..."),

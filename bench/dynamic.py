@@ -159,7 +159,8 @@ def run_scene(scene: str, variants: list[str], work: Path, args: argparse.Namesp
 
     data = work / f"data_{scene}"
     if not (data / "gt_meshes.npz").exists():
-        write_dataset(get_scene(scene), data, n_frames=args.frames, resolution=args.res)
+        scene_obj = get_scene(scene, seed=args.scene_seed)
+        write_dataset(scene_obj, data, n_frames=args.frames, resolution=args.res)
     job = work / f"job_{scene}"
     if args.fresh and job.exists():
         shutil.rmtree(job)
@@ -325,6 +326,13 @@ def main() -> int:
     )
     ap.add_argument("--res", type=int, default=256, help="dataset and working resolution")
     ap.add_argument("--frames", type=int, default=16, help="frames in the synthetic video")
+    ap.add_argument(
+        "--scene-seed",
+        type=int,
+        default=0,
+        help="seed of the synthetic scenes (colours and a +-5 %% motion amplitude); the "
+        "tuning used 0, other seeds check that the numbers hold on unseen variations",
+    )
     ap.add_argument("--preset", default="preview", choices=("preview", "paper"))
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--workdir", type=Path, help="keep datasets and jobs here (default: temp)")

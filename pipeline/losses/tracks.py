@@ -80,12 +80,10 @@ def track_loss(
         raise LossError(f"image_side and huber_px must be > 0, got {image_side}, {huber_px}")
     w = torch.where(torch.isfinite(target).all(-1), weight, torch.zeros_like(weight))
     tgt = torch.nan_to_num(target, nan=0.0)
-    total = w.sum()
-    if float(total) <= 0:
-        return uv.sum() * 0.0
     diff = (uv - tgt) / image_side
     r = torch.sqrt((diff * diff).sum(-1) + 1e-18)
-    return (w * huber(r, huber_px / 256.0)).sum() / total
+    # no weight at all gives 0 (0 / tiny), without a host sync in the training step
+    return (w * huber(r, huber_px / 256.0)).sum() / w.sum().clamp_min(1e-12)
 
 
 def edge_strain(

@@ -40,6 +40,7 @@ from jaxtyping import Float, Int
 from torch import Tensor
 
 from pipeline.config import DynamicConfig, PipelineConfig
+from pipeline.conventions.cameras import project_points
 from pipeline.deform import (
     DeformationNetwork,
     DeformError,
@@ -240,7 +241,8 @@ class RestModel:
             )
 
     def rest_shape(self) -> tuple[Float[Tensor, "V 3"], DeformationGraph]:
-        """The rest vertices and graph, with the learned depth offsets applied."""
+        """The rest vertices and graph, with the learned depth offsets applied (computed once
+        per step by the caller and passed on: it is differentiable in the offsets)."""
         if self.rest_depth is None:
             return self.verts, self.graph
         g = self.graph
@@ -254,6 +256,13 @@ class RestModel:
             metric=g.metric,
         )
         return v, moved
+
+    def rest_edge_lengths(self, rest_verts: Tensor) -> Tensor:
+        """Edge lengths of ``rest_verts`` (the stored ones while the rest shape is fixed)."""
+        if self.rest_depth is None:
+            return self.rest_edge_len
+        e = self.edges
+        return (rest_verts[e[:, 0]] - rest_verts[e[:, 1]]).norm(dim=-1)
 
     def arap_at(self, rest_verts: Tensor) -> ArapWeights | None:
         """The ARAP rest data for ``rest_verts`` (same cotangent weights)."""
@@ -269,10 +278,15 @@ class RestModel:
         return self.rest_gaussians.n
 
     def deform(
-        self, net: DeformationNetwork, taus: Float[Tensor, " T"]
+        self,
+        net: DeformationNetwork,
+        taus: Float[Tensor, " T"],
+        shape: tuple[Tensor, DeformationGraph] | None = None,
     ) -> tuple[SkinnedVertices, DeformedGaussians]:
+        """Skinned vertices and Gaussians at ``taus``; ``shape`` is ``rest_shape()`` when
+        the caller already has it."""
         tf = net(self.graph.node_positions, taus)  # Ψ sees the refined node positions
-        verts, graph = self.rest_shape()
+        verts, graph = shape if shape is not None else self.rest_shape()
         sk = skin(verts, graph, tf, self.mode)
         g = self.rest_gaussians
         dg = deform_surface_gaussians(
@@ -365,8 +379,6 @@ class _Objective:
 
     def track_term(self, sk: SkinnedVertices, idx: np.ndarray, outs: list) -> Tensor:
         """The track loss of the sampled frames (``pipeline.losses.tracks``)."""
-        from pipeline.conventions.cameras import project_points
-
         tt = self.tracks
         assert tt is not None
         pts = surface_points(sk.verts, tt.tri, tt.bary)  # [F, M, 3]
@@ -383,7 +395,9 @@ class _Objective:
     def __call__(self, net: DeformationNetwork, idx: np.ndarray):
         cfg, rest = self.cfg, self.rest
         sel = torch.as_tensor(idx, dtype=torch.long, device=self.times.device)
-        sk, dg = rest.deform(net, self.times[sel])
+        shape = rest.rest_shape()
+        rest_v = shape[0]
+        sk, dg = rest.deform(net, self.times[sel], shape)
         refs: list[Tensor] = []
         masks: list[Tensor] = []
         rgbs: list[Tensor] = []
@@ -399,7 +413,6 @@ class _Objective:
             "mask": torch.stack(masks).mean(),
         }
         total = cfg.w_ref * terms["ref"] + cfg.w_mask * terms["mask"]
-        rest_v, _ = rest.rest_shape()
         arap = rest.arap_at(rest_v)
         if arap is not None:
             terms["arap"] = arap_energy(arap, sk.verts, sk.rotation_matrices()).mean()
@@ -412,9 +425,8 @@ class _Objective:
             terms["track"] = self.track_term(sk, idx, outs)
             total = total + cfg.w_track * terms["track"]
         if cfg.w_strain > 0:
-            e = rest.edges
-            rest_len = (rest_v[e[:, 0]] - rest_v[e[:, 1]]).norm(dim=-1)
-            terms["strain"] = edge_strain(sk.verts, e, rest_len)
+            rest_len = rest.rest_edge_lengths(rest_v)
+            terms["strain"] = edge_strain(sk.verts, rest.edges, rest_len)
             total = total + cfg.w_strain * terms["strain"]
         if cfg.w_depth > 0 or cfg.w_depth_mean > 0:
             dz = (sk.verts - rest_v) @ self.view_axis  # [F, V]
@@ -666,8 +678,6 @@ def _evaluate(
 def _track_errors(result: DynamicResult, tracks: TracksResult, pre: PreprocessResult) -> list:
     """Per frame, the median distance (working pixels) between the result's surface points
     and the lifted tracks the tracker flags visible (None where there are none)."""
-    from pipeline.conventions.cameras import project_points
-
     keep = np.nonzero(tracks.lifted)[0]
     if len(keep) == 0 or tracks.xy.shape[0] != result.n_frames:
         return []

@@ -168,8 +168,7 @@ class _Anchor:
     """Dense map from a seed frame's pixels to their chained positions in the current frame,
     corrected by direct seed-frame -> current-frame matches."""
 
-    def __init__(self, frame: int, h: int, w: int) -> None:
-        self.frame = frame
+    def __init__(self, h: int, w: int) -> None:
         gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
         self.grid = np.stack([gx + 0.5, gy + 0.5], -1)  # [H, W, 2]
         self.disp = np.zeros((h, w, 2), np.float32)  # seed frame pixel -> current frame
@@ -189,6 +188,8 @@ def track_points(
     """Tracks over all frames of ``rgb`` (float [0, 1] or uint8, [T, H, W, 3]) inside
     ``masks`` ([T, H, W], > 0.5 is foreground), seeded on ``ref_frame`` (frames before it
     are not tracked backwards; the pipeline's reference frame is 0)."""
+    import cv2
+
     _check_inputs(rgb, masks)
     T, H, W = masks.shape
     if not 0 <= ref_frame < T:
@@ -196,8 +197,16 @@ def track_points(
     p = params
     image = choose_image(rgb[ref_frame], masks[ref_frame]) if p.image == "auto" else p.image
 
+    plain: dict[tuple[int, int], np.ndarray] = {}  # flows without an initial field
+
     def flow(a: int, b: int, init: np.ndarray | None = None) -> np.ndarray:
-        return dense_flow(rgb[a], rgb[b], p.method, init=init, image=image)
+        """Flow from frame a to frame b; the ones without ``init`` are computed once (the
+        anchor's and the revival's backward matches are the same)."""
+        if init is not None:
+            return dense_flow(rgb[a], rgb[b], p.method, init=init, image=image)
+        if (a, b) not in plain:
+            plain[(a, b)] = dense_flow(rgb[a], rgb[b], p.method, image=image)
+        return plain[(a, b)]
 
     mask_e = [_eroded(m, p.erode_px) for m in masks]
 
@@ -236,7 +245,7 @@ def track_points(
             return lost
         direct = flow(ref_frame, frame)
         back = flow(frame, ref_frame)
-        s = seeds[lost - ref_ids[0]]
+        s = seed_of(lost)
         d = sample_bilinear(direct, s)
         q = s + d
         fb = np.linalg.norm(d + sample_bilinear(back, q), axis=1)
@@ -252,10 +261,13 @@ def track_points(
             conf_cols[i][frame] = float(np.exp(-0.5 * (fb[k] / p.sigma_px) ** 2))
         return lost[good]
 
+    def seed_of(ids: np.ndarray) -> np.ndarray:
+        """The seed pixels of tracks ``ids`` (their positions in their start frames)."""
+        return np.stack([xy_cols[i][start[i]] for i in ids]).astype(np.float64)
+
     alive = new_tracks(ref_frame, seeds)
     ref_ids = alive.copy()
-    seed_xy = {int(i): seeds[k] for k, i in enumerate(alive)}  # track -> its seed pixel
-    anchors: dict[int, _Anchor] = {ref_frame: _Anchor(ref_frame, H, W)} if p.anchor else {}
+    anchors: dict[int, _Anchor] = {ref_frame: _Anchor(H, W)} if p.anchor else {}
 
     for t in range(ref_frame, T - 1):
         fwd = flow(t, t + 1)
@@ -283,7 +295,7 @@ def track_points(
                 sel = np.array([start[i] == frame for i in alive])
                 if not sel.any():
                     continue
-                s = np.stack([seed_xy[int(i)] for i in alive[sel]])
+                s = seed_of(alive[sel])
                 qd = s + sample_bilinear(direct, s)
                 fbd = np.linalg.norm(
                     sample_bilinear(direct, s) + sample_bilinear(back_d, qd), axis=1
@@ -319,8 +331,6 @@ def track_points(
                 occ = np.zeros((H, W), bool)
                 ij = np.clip(np.floor(live).astype(np.int64), 0, [W - 1, H - 1])
                 occ[ij[:, 1], ij[:, 0]] = True
-                import cv2
-
                 r = max(p.stride // 2, 1)
                 k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
                 occ = cv2.dilate(occ.astype(np.uint8), k).astype(bool)
@@ -329,14 +339,13 @@ def track_points(
             cand = cand[: p.max_tracks - len(xy_cols)]
             if len(cand):
                 ids = new_tracks(t + 1, cand)
-                for k, i in enumerate(ids):
-                    seed_xy[int(i)] = cand[k]
                 alive = np.concatenate([alive, ids])
                 if p.anchor:
-                    anchors[t + 1] = _Anchor(t + 1, H, W)
+                    anchors[t + 1] = _Anchor(H, W)
         # anchors with no live track left cost flow computations for nothing
         live_starts = {start[i] for i in alive}
         anchors = {f: a for f, a in anchors.items() if f in live_starts}
+        plain.clear()  # every pair of the next step involves frame t + 2
 
     M = len(xy_cols)
     if M == 0:

@@ -141,7 +141,8 @@ def _serve(args: argparse.Namespace) -> int:
     env["DM4D_STAGE_RUNNER"] = args.stage_runner
     key = None
     if not env.get("DM4D_API_KEYS"):
-        key = secrets.token_urlsafe(24)
+        # hex, so a key never starts with "-" (argparse would read "--api-key -x…" as a flag)
+        key = secrets.token_hex(24)
         env["DM4D_API_KEYS"] = f"local:{key}"
         env.setdefault("DM4D_MODE", "development")
     redis_server = None

@@ -73,6 +73,8 @@ def serve(data: Path, port: int) -> tuple[subprocess.Popen[str], str]:
         if not line and proc.poll() is not None:
             break
     assert key, "".join(lines)
+    # a key that began with "-" made "--api-key KEY" a parse error (a flaky CI failure)
+    assert all(c in "0123456789abcdef" for c in key) and len(key) == 48, key
     return proc, key
 
 

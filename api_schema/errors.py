@@ -35,6 +35,7 @@ class ErrorCode(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
     not_a_video = "not_a_video"
     truncated_video = "truncated_video"
     video_too_long = "video_too_long"
+    prompt_outside_frame = "prompt_outside_frame"
     # state conflicts and limits
     job_not_cancelable = "job_not_cancelable"
     job_not_retryable = "job_not_retryable"
@@ -51,6 +52,8 @@ class ErrorCode(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
     stage_timeout = "stage_timeout"
     worker_lost = "worker_lost"
     invalid_input = "invalid_input"
+    needs_prompt = "needs_prompt"  # the camera moves: give a box (options.box)
+    no_foreground = "no_foreground"
 
 
 ERROR_STATUS: dict[ErrorCode, int] = {
@@ -75,6 +78,7 @@ ERROR_STATUS: dict[ErrorCode, int] = {
     ErrorCode.empty_upload: 422,
     ErrorCode.truncated_video: 422,
     ErrorCode.video_too_long: 422,
+    ErrorCode.prompt_outside_frame: 422,
     ErrorCode.too_many_jobs: 429,
     ErrorCode.internal_error: 500,
     ErrorCode.not_ready: 503,

@@ -11,12 +11,14 @@ import mimetypes
 from datetime import datetime
 from enum import Enum
 from pathlib import PurePath
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from api_schema.errors import ErrorBody
 
+MaskMethod = Literal["auto", "alpha", "prompt", "matting", "background", "temporal"]
+Coord = Annotated[int, Field(ge=0, le=65_536)]
 StageName = Literal["preprocess", "coarse", "refine", "tracks", "dynamic", "export"]
 STAGE_NAMES: tuple[StageName, ...] = (
     "preprocess",
@@ -73,12 +75,58 @@ class JobOptions(BaseModel):
         default=None, ge=1, le=100_000, description="steps between in-stage checkpoints"
     )
     until: StageName | None = Field(default=None, description="stop after this stage (inclusive)")
+    mask: MaskMethod | None = Field(
+        default=None,
+        description="how the object is found: auto (default) tries alpha, the prompt, the "
+        "matting model, a uniform border, then a still-camera background model",
+    )
+    box: tuple[Coord, Coord, Coord, Coord] | None = Field(
+        default=None,
+        description="prompt box [x0, y0, x1, y1] around the object on frame prompt_frame, in "
+        "source pixels (ends exclusive); needed when the camera moves",
+    )
+    fg_points: list[tuple[Coord, Coord]] | None = Field(
+        default=None, max_length=64, description="prompt points [x, y] on the object"
+    )
+    bg_points: list[tuple[Coord, Coord]] | None = Field(
+        default=None, max_length=64, description="prompt points [x, y] on the background"
+    )
+    prompt_frame: int | None = Field(
+        default=None, ge=0, le=511, description="sampled frame the prompt is drawn on (0)"
+    )
+    matting_model: str | None = Field(
+        default=None,
+        pattern=r"^[A-Za-z0-9._-]{1,64}$",
+        description="a local matting model the operator registered by name "
+        "(DM4D_MATTING_MODELS on the server)",
+    )
     batch: str | None = Field(
         default=None,
         pattern=r"^[A-Za-z0-9._-]{1,64}$",
         description="batch label for grouping/filtering",
     )
     name: str | None = Field(default=None, max_length=200, description="free-form label")
+
+    @field_validator("box")
+    @classmethod
+    def _box_not_empty(
+        cls, v: tuple[int, int, int, int] | None
+    ) -> tuple[int, int, int, int] | None:
+        if v is not None and not (v[2] > v[0] and v[3] > v[1]):
+            raise ValueError("the box is empty: need x1 > x0 and y1 > y0")
+        return v
+
+
+def model_registry_names(text: str) -> list[str]:
+    """The names in a ``name=path[,name=path]`` registry (``DM4D_MATTING_MODELS``); the worker
+    resolves the paths (pipeline.stages.matting.parse_registry validates them fully)."""
+    names = []
+    for item in (p.strip() for p in text.split(",")):
+        if item:
+            name, sep, _ = item.partition("=")
+            if sep:
+                names.append(name.strip())
+    return names
 
 
 # The Create schema of the Create/Public pair (the upload itself is the multipart file part).

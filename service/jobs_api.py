@@ -27,7 +27,7 @@ from api_schema import (
     StatusEvent,
 )
 from api_schema.errors import ERROR_STATUS, ErrorCode
-from api_schema.jobs import StageProgress
+from api_schema.jobs import StageProgress, model_registry_names
 from api_schema.store import JobRecord, encode_fields, is_job_id, new_job_id, utcnow
 from service import queueing
 from service.auth import Owner
@@ -149,6 +149,14 @@ def _parse_options(raw: str | None, st: AppState) -> JobOptions:
             f"n_frames must be at most {s.max_frames} on this server",
             {"errors": [{"loc": ["n_frames"], "msg": f"at most {s.max_frames}", "type": "limit"}]},
         )
+    if opts.matting_model is not None and opts.matting_model not in model_registry_names(
+        s.matting_models
+    ):
+        raise ApiError(
+            ErrorCode.invalid_options,
+            f"matting_model {opts.matting_model!r} is not registered on this server",
+            {"errors": [{"loc": ["matting_model"], "msg": "unknown model", "type": "value_error"}]},
+        )
     if opts.until is not None and opts.until not in s.stages:
         raise ApiError(
             ErrorCode.invalid_options,
@@ -156,6 +164,30 @@ def _parse_options(raw: str | None, st: AppState) -> JobOptions:
             {"errors": [{"loc": ["until"], "msg": "unknown stage", "type": "value_error"}]},
         )
     return opts
+
+
+def _check_prompt(opts: JobOptions, width: int | None, height: int | None) -> None:
+    """A prompt box or point must lie inside the probed frame size (422 otherwise)."""
+    if width is None or height is None:
+        return
+    bad: list[dict] = []
+    if opts.box is not None:
+        x0, y0, x1, y1 = opts.box
+        if not (x1 > x0 and y1 > y0):
+            bad.append({"loc": ["box"], "msg": "empty: need x1 > x0 and y1 > y0"})
+        elif x1 > width or y1 > height:
+            bad.append({"loc": ["box"], "msg": f"outside the {width}x{height} frame"})
+    for name in ("fg_points", "bg_points"):
+        for i, (x, y) in enumerate(getattr(opts, name) or []):
+            if x >= width or y >= height:
+                bad.append({"loc": [name, i], "msg": f"outside the {width}x{height} frame"})
+    if bad:
+        raise ApiError(
+            ErrorCode.prompt_outside_frame,
+            f"the prompt does not lie inside the {width}x{height} video frame "
+            "(source pixels, x0,y0 inclusive, x1,y1 exclusive)",
+            {"errors": bad, "width": width, "height": height},
+        )
 
 
 def _stages_for(opts: JobOptions, st: AppState) -> list[str]:
@@ -204,6 +236,7 @@ async def _replay(st: AppState, owner: str, job_id: str) -> JobPublic:
             ErrorCode.empty_upload,
             ErrorCode.truncated_video,
             ErrorCode.video_too_long,
+            ErrorCode.prompt_outside_frame,
             ErrorCode.too_many_jobs,
         ),
     },
@@ -241,6 +274,7 @@ async def create_job(
         probe = await run_in_threadpool(
             probe_upload, upload.path, s.max_input_frames, 4 * s.max_upload_bytes
         )
+        _check_prompt(opts, probe.width, probe.height)
         await run_in_threadpool(_place_input, job_dir, upload.path, upload.filename, probe)
         shutil.rmtree(job_dir / ".upload", ignore_errors=True)
         now = utcnow()

@@ -94,6 +94,11 @@ class ServiceSettings(BaseSettings):
     max_frames: int = Field(default=256, ge=1, description="largest n_frames a job may ask for")
     max_input_frames: int = Field(default=20_000, ge=1, description="longest accepted input video")
     max_active_jobs_per_key: int = Field(default=4, ge=1)
+    matting_models: str = Field(
+        default="",
+        description="local matting models jobs may pick by name: 'name=/path/model.onnx,...' "
+        "(the workers need the same setting; files are never downloaded)",
+    )
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     queue: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
     key_prefix: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")

@@ -19,6 +19,10 @@ class WorkerSettings(BaseSettings):
         validation_alias=AliasChoices("REDIS_URL", "DM4D_REDIS_URL"),
     )
     data_dir: Path = Path("dm4d-data")
+    matting_models: str = Field(
+        default="",
+        description="'name=/path/model.onnx,...': matting models a job may pick by name",
+    )
     queue: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
     key_prefix: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
     stage_runner: Literal["pipeline", "stub"] = Field(

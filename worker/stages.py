@@ -82,13 +82,19 @@ def deterministic_errors(kind: str) -> tuple[type[BaseException], ...]:
     return (err,) if isinstance(err, type) and issubclass(err, BaseException) else ()
 
 
-def build_config(options: JobOptions) -> PipelineConfig:
-    """The pipeline config of a job: the preset, then the client's overrides."""
+def build_config(options: JobOptions, matting_models: str = "") -> PipelineConfig:
+    """The pipeline config of a job: the preset, then the client's overrides. A matting
+    model is chosen by name from the ``matting_models`` registry (never a client path)."""
     preset = _pipeline("pipeline.config").preset
     overrides: dict[str, Any] = {}
     mapping = {
         "n_frames": "preprocess.n_frames",
         "resolution": "preprocess.resolution",
+        "mask": "preprocess.mask",
+        "box": "preprocess.box",
+        "fg_points": "preprocess.fg_points",
+        "bg_points": "preprocess.bg_points",
+        "prompt_frame": "preprocess.prompt_frame",
         "refine_steps": "refine.steps",
         "dynamic_steps": "dynamic.steps",
         "seed": "seed",
@@ -98,6 +104,12 @@ def build_config(options: JobOptions) -> PipelineConfig:
         value = getattr(options, field)
         if value is not None:
             overrides[key] = value
+    if options.matting_model is not None:
+        matting = _pipeline("pipeline.stages.matting")
+        registry = matting.parse_registry(matting_models)
+        overrides["preprocess.matting_model_path"] = str(
+            matting.resolve_model(options.matting_model, registry)
+        )
     return preset(options.preset).with_overrides(overrides) if overrides else preset(options.preset)
 
 

@@ -136,10 +136,13 @@ class StageTask:
         try:
             if not stage_available(s.stage_runner, stage):
                 raise StageUnavailable(f"the pipeline has no {stage!r} stage yet")
-            config = build_config(rec.options)
+            config = build_config(rec.options, s.matting_models)
             write_config(job_dir, config)
         except StageUnavailable as exc:
             return self._failed(rec, stage, ErrorCode.stage_unavailable, str(exc), rq_job)
+        except deterministic_errors(s.stage_runner) as exc:  # e.g. an unknown matting model
+            code = str(getattr(exc, "code", ErrorCode.stage_failed.value))
+            return self._failed(rec, stage, code, getattr(exc, "message", str(exc)), rq_job)
         except ValueError as exc:
             return self._failed(rec, stage, ErrorCode.invalid_input, str(exc), rq_job)
         sink = RedisProgressSink(

@@ -53,6 +53,8 @@ class CropRecord:
     touches_border: bool = False
     object_radius: float = 0.5
     warnings: list[str] = field(default_factory=list)
+    mask_reason: str = ""  # why mask_method was chosen (auto) or "preprocess.mask=..."
+    mask_details: dict = field(default_factory=dict)  # measurements behind the choice
 
     def to_source(self, uv: np.ndarray) -> np.ndarray:
         """Working-resolution pixel coordinates [..., 2] -> source pixel coordinates."""
@@ -64,10 +66,14 @@ class CropRecord:
         return (xy - np.array([self.crop_x0, self.crop_y0], dtype=np.float64)) * self.scale
 
 
+MASK_PREVIEW_NAME = "mask_preview.png"
+
+
 @dataclass(frozen=True)
 class PreprocessResult:
     frames: VideoFrames
     record: CropRecord
+    preview: np.ndarray | None = None  # float32 [H, W, 3] mask preview; not reloaded
 
     @property
     def camera(self) -> OrbitCamera:
@@ -131,6 +137,8 @@ def save_preprocess(result: PreprocessResult, stage_dir: Path) -> None:
         fps=np.float64(f.fps),
     )
     write_json(stage_dir / "record.json", asdict(result.record))
+    if result.preview is not None:
+        write_png(stage_dir / MASK_PREVIEW_NAME, result.preview)
     png_dir = stage_dir / "frames"
     png_dir.mkdir(exist_ok=True)
     for i in range(f.n_frames):

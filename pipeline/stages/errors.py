@@ -45,6 +45,19 @@ class NoForeground(PipelineError):
     code = "no_foreground"
 
 
+class NeedsPrompt(PipelineError):
+    """The camera moves and nothing else separates the object: a box prompt is needed."""
+
+    code = "needs_prompt"
+
+
+class PromptOutsideFrame(PipelineError):
+    """The box or points of ``preprocess.box`` / ``fg_points`` / ``bg_points`` do not lie
+    inside the frame (or the prompt frame is not a sampled frame)."""
+
+    code = "prompt_outside_frame"
+
+
 class TooManyFrames(PipelineError):
     """The input has more frames than ``preprocess.max_input_frames`` allows."""
 

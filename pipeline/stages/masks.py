@@ -7,21 +7,19 @@ largest connected component and filling of small holes clean the result; GrabCut
 refine it. ``background_alpha`` then turns the hard mask into a soft alpha along the
 boundary by difference keying (anti-aliased edges, video chroma bleeding).
 
-The matting hook loads a model from a local file only (an exported program ``.pt2`` from
-``torch.export.save``, TorchScript ``.pt``/``.ts``, or ONNX with onnxruntime installed):
-image ``[1, 3, H, W]`` float in [0, 1] -> alpha ``[1, 1, H, W]`` (or ``[1, H, W]`` /
-``[H, W]``) in [0, 1]. Nothing is ever downloaded.
+Local matting models (``.pt2`` / TorchScript / ONNX, an optional sidecar layout JSON,
+batched inference, never downloaded) live in :mod:`pipeline.stages.matting`;
+``MattingModel`` is re-exported here.
 """
 
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
 
-from pipeline.stages.errors import MattingUnavailable
+from pipeline.stages.matting import MattingModel as MattingModel  # re-export
 
 log = logging.getLogger(__name__)
 
@@ -193,87 +191,3 @@ def grabcut_refine(img: np.ndarray, mask: np.ndarray, iters: int = 4) -> np.ndar
     out = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
     out = cv2.resize(out.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
     return clean_mask(out, 0) if out.any() else mask
-
-
-class MattingModel:
-    """A local matting model: torch.export (.pt2), TorchScript (.pt/.pth/.ts) or ONNX."""
-
-    def __init__(self, path: str | Path, max_side: int = 1024) -> None:
-        self.path = Path(path).expanduser()
-        self.max_side = int(max_side)
-        if not self.path.is_file():
-            raise MattingUnavailable(
-                f"matting_model_path {str(self.path)!r} is not a file (models are never "
-                "downloaded; give a local TorchScript or ONNX file)"
-            )
-        suffix = self.path.suffix.lower()
-        if suffix == ".onnx":
-            try:
-                import onnxruntime as ort
-            except ImportError as exc:
-                raise MattingUnavailable(
-                    f"{self.path.name} is an ONNX model but onnxruntime is not installed"
-                ) from exc
-            try:
-                self._session = ort.InferenceSession(str(self.path))
-            except Exception as exc:  # noqa: BLE001 - any loader failure is the same error
-                raise MattingUnavailable(f"cannot load ONNX model {self.path.name}: {exc}") from exc
-            self._kind = "onnx"
-        elif suffix == ".pt2":
-            import torch
-
-            try:
-                self._module = torch.export.load(str(self.path)).module()
-            except Exception as exc:  # noqa: BLE001
-                raise MattingUnavailable(
-                    f"cannot load {self.path.name} as a torch.export program: {exc}"
-                ) from exc
-            self._kind = "torch"
-        else:
-            import warnings
-
-            import torch
-
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", DeprecationWarning)
-                    self._module = torch.jit.load(str(self.path), map_location="cpu").eval()
-            except Exception as exc:  # noqa: BLE001
-                raise MattingUnavailable(
-                    f"cannot load {self.path.name} as a TorchScript model: {exc}"
-                ) from exc
-            self._kind = "torch"
-
-    def __call__(self, img: np.ndarray) -> np.ndarray:
-        """Alpha float32 [H, W] in [0, 1] for an RGB(A) frame."""
-        import cv2
-
-        _check_rgb("img", img)
-        rgb = _as_float_rgb(img)
-        h, w = rgb.shape[:2]
-        s = min(1.0, self.max_side / max(h, w))
-        x = cv2.resize(
-            rgb, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA
-        )
-        x = np.ascontiguousarray(x.transpose(2, 0, 1)[None], dtype=np.float32)
-        try:
-            if self._kind == "onnx":
-                name = self._session.get_inputs()[0].name
-                y = np.asarray(self._session.run(None, {name: x})[0])
-            else:
-                import torch
-
-                with torch.no_grad():
-                    y = self._module(torch.from_numpy(x))
-                if isinstance(y, tuple | list):
-                    y = y[0]
-                y = y.detach().cpu().float().numpy()
-        except Exception as exc:  # noqa: BLE001
-            raise MattingUnavailable(f"matting model {self.path.name} failed: {exc}") from exc
-        y = np.squeeze(y)
-        if y.ndim != 2:
-            raise MattingUnavailable(
-                f"matting model {self.path.name} must return one alpha channel, got shape {y.shape}"
-            )
-        y = cv2.resize(y.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-        return np.clip(y, 0.0, 1.0)

@@ -15,17 +15,20 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.config import PipelineConfig, PreprocessConfig
 from pipeline.conventions.cameras import DEFAULT_DISTANCE, DEFAULT_FOV_Y_DEG
+from pipeline.stages import bgmodel
 from pipeline.stages import masks as masks_mod
+from pipeline.stages import prompt as prompt_mod
 from pipeline.stages.artifacts import CropRecord, PreprocessResult, load_preprocess, save_preprocess
 from pipeline.stages.context import StageContext, StageInterrupted
-from pipeline.stages.errors import MattingUnavailable, NoForeground
+from pipeline.stages.errors import MattingUnavailable, NeedsPrompt, NoForeground
+from pipeline.stages.mask_preview import mask_preview
 from pipeline.stages.video_io import DecodedFrames, DecodeLimits, read_frames
 from pipeline.structures import VideoFrames
 
@@ -104,41 +107,139 @@ def premultiply(rgb: np.ndarray, alpha: np.ndarray, background: list[float] | No
     return np.clip(rgb - (1.0 - a) * bg, 0.0, a)
 
 
-def compute_masks(
-    decoded: DecodedFrames, cfg: PreprocessConfig
-) -> tuple[list[np.ndarray], str, list[float] | None]:
-    """Per-frame alpha float32 [H, W], the method used, and the background colour if any."""
-    method = cfg.mask
+UNIFORM_NOISE_MAX = 0.05  # robust spread of the border band around its median colour
+UNIFORM_FRAC_MIN = 0.6  # share of border pixels within bg_threshold of it (an object may cut it)
+
+
+@dataclass
+class MaskChoice:
+    """The per-frame alphas and how they were made (recorded in the crop record)."""
+
+    alphas: list[np.ndarray]
+    method: str  # alpha | prompt | matting | background | temporal
+    reason: str
+    background_rgb: list[float] | None = None
+    details: dict = field(default_factory=dict)
+
+
+def border_uniformity(frames: list[np.ndarray], threshold: float) -> tuple[float, float]:
+    """(median border noise, median share of border pixels near the border colour) over
+    the frames: a uniform backdrop has little noise and nearly every border pixel on it."""
+    noises, fracs = [], []
+    for f in frames:
+        rgb = _to_float(f)
+        h, w = rgb.shape[:2]
+        band = masks_mod.border_band(h, w, max(2, int(round(0.02 * min(h, w)))))
+        bg, noise = masks_mod.estimate_background(f)
+        d = np.linalg.norm(rgb[band] - bg, axis=1)
+        noises.append(noise)
+        fracs.append(float((d <= threshold).mean()))
+    return float(np.median(noises)), float(np.median(fracs))
+
+
+def _prompt(cfg: PreprocessConfig) -> prompt_mod.Prompt | None:
+    if cfg.box is None and not cfg.fg_points:
+        return None
+    return prompt_mod.Prompt(
+        box=cfg.box, fg_points=cfg.fg_points, bg_points=cfg.bg_points, frame=cfg.prompt_frame
+    )
+
+
+def _uniform(decoded: DecodedFrames, cfg: PreprocessConfig, reason: str) -> MaskChoice:
+    out, bgs = [], []
+    for f in decoded.frames:
+        bg, noise = masks_mod.estimate_background(f)
+        m = masks_mod.background_mask(
+            f, threshold=cfg.bg_threshold, background=bg, noise=noise, grabcut=cfg.grabcut
+        )
+        out.append(masks_mod.background_alpha(f, m, bg))
+        bgs.append(bg)
+    bg_mean = np.mean(bgs, axis=0).astype(float).round(4).tolist()
+    method = "grabcut" if cfg.grabcut else "background"
+    return MaskChoice(out, method, reason, bg_mean)
+
+
+def compute_masks(decoded: DecodedFrames, cfg: PreprocessConfig, progress=None) -> MaskChoice:
+    """Per-frame alpha float32 [H, W] and the method used, chosen as ``preprocess.mask``
+    says; ``auto`` tries alpha -> prompt -> matting model -> uniform border -> temporal
+    background model (still camera only) and otherwise fails with ``needs_prompt``."""
+    frames = decoded.frames
+    h, w = frames[0].shape[:2]
+    prompt = _prompt(cfg)
+    if prompt is not None:
+        prompt_mod.check_prompt(prompt, w, h, len(frames))
+    method, reason = cfg.mask, f"preprocess.mask={cfg.mask}"
+    details: dict = {}
     if method == "auto":
         if decoded.has_alpha:
-            method = "alpha"
+            method, reason = "alpha", "the input carries an alpha channel"
+        elif prompt is not None:
+            method, reason = "prompt", "a box/point prompt was given"
         elif cfg.matting_model_path:
-            method = "matting"
+            method, reason = "matting", "a matting model is configured"
         else:
-            method = "background"
+            noise, frac = border_uniformity(frames, cfg.bg_threshold)
+            details.update(border_noise=round(noise, 4), border_uniform_frac=round(frac, 4))
+            if noise <= UNIFORM_NOISE_MAX and frac >= UNIFORM_FRAC_MIN:
+                method = "background"
+                reason = (
+                    f"the frame border is one colour ({frac:.0%} of border pixels within "
+                    f"bg_threshold, noise {noise:.3f})"
+                )
+            else:
+                motion = bgmodel.camera_motion(frames)
+                details["camera_motion_px"] = round(float(motion.median_px), 3)
+                if len(frames) >= 3 and motion.median_px < cfg.still_px:
+                    method = "temporal"
+                    reason = (
+                        f"the border is not uniform ({frac:.0%} near one colour) and the camera "
+                        f"is still (median flow {motion.median_px:.2f} px < {cfg.still_px})"
+                    )
+                else:
+                    why = (
+                        f"the camera moves (median flow {motion.median_px:.2f} px between "
+                        f"sampled frames, still below {cfg.still_px})"
+                        if len(frames) >= 3
+                        else "too few frames for a background model"
+                    )
+                    raise NeedsPrompt(
+                        f"cannot find the object on its own: the background is not uniform "
+                        f"and {why}. Give a box around the object on the first sampled frame: "
+                        "--set preprocess.box=x0,y0,x1,y1 (source pixels), the job option "
+                        "'box', or draw it in the dashboard"
+                    )
     match method:
         case "alpha":
             if not decoded.has_alpha:
                 raise NoForeground("preprocess.mask is 'alpha' but the input has no alpha channel")
-            return [masks_mod.alpha_mask(f) for f in decoded.frames], "alpha", None
+            alphas = [masks_mod.alpha_mask(f) for f in frames]
+            return MaskChoice(alphas, "alpha", reason, None, details)
+        case "prompt":
+            if prompt is None:
+                raise NeedsPrompt(
+                    "preprocess.mask is 'prompt' but no prompt was given: "
+                    "--set preprocess.box=x0,y0,x1,y1"
+                )
+            res = prompt_mod.propagate_prompt(frames, prompt, progress=progress)
+            details.update(prompt_held=res.held, prompt_frame=prompt.frame)
+            return MaskChoice(res.alphas, "prompt", reason, None, details)
         case "matting":
             if not cfg.matting_model_path:
                 raise MattingUnavailable(
                     "preprocess.mask is 'matting' but preprocess.matting_model_path is not set"
                 )
             model = masks_mod.MattingModel(cfg.matting_model_path)
-            return [model(f) for f in decoded.frames], "matting", None
+            details["matting_model"] = Path(cfg.matting_model_path).name
+            return MaskChoice(model.predict(frames), "matting", reason, None, details)
+        case "temporal":
+            if len(frames) < 3:
+                raise NoForeground("the temporal background model needs at least 3 frames")
+            alphas = bgmodel.background_model_masks(frames, grabcut=True)
+            return MaskChoice(alphas, "temporal", reason, None, details)
         case _:
-            out, bgs = [], []
-            for f in decoded.frames:
-                bg, noise = masks_mod.estimate_background(f)
-                m = masks_mod.background_mask(
-                    f, threshold=cfg.bg_threshold, background=bg, noise=noise, grabcut=cfg.grabcut
-                )
-                out.append(masks_mod.background_alpha(f, m, bg))
-                bgs.append(bg)
-            bg_mean = np.mean(bgs, axis=0).astype(float).round(4).tolist()
-            return out, "grabcut" if cfg.grabcut else "background", bg_mean
+            choice = _uniform(decoded, cfg, reason)
+            choice.details.update(details)
+            return choice
 
 
 def _bbox(m: np.ndarray) -> tuple[int, int, int, int]:
@@ -147,10 +248,15 @@ def _bbox(m: np.ndarray) -> tuple[int, int, int, int]:
 
 
 def preprocess_frames(
-    decoded: DecodedFrames, cfg: PreprocessConfig, source_name: str, ctx: StageContext | None
+    decoded: DecodedFrames,
+    cfg: PreprocessConfig,
+    source_name: str,
+    ctx: StageContext | None,
+    progress=None,
 ) -> PreprocessResult:
     """Masks, union crop, square pad, resize, composite. Pure apart from logging."""
-    alphas, method, bg = compute_masks(decoded, cfg)
+    choice = compute_masks(decoded, cfg, progress)
+    alphas, method, bg = choice.alphas, choice.method, choice.background_rgb
     h, w = alphas[0].shape
     union = np.zeros((h, w), bool)
     for a in alphas:
@@ -158,13 +264,15 @@ def preprocess_frames(
     frac = union.mean()
     if frac < MIN_FOREGROUND_FRAC:
         raise NoForeground(
-            f"no foreground found in {source_name!r} (mask method {method!r}); the object must "
-            "stand out from a uniform background, or the input must carry alpha"
+            f"no foreground found in {source_name!r} (mask method {method!r}: "
+            f"{choice.reason}); give a box around the object (--set preprocess.box=x0,y0,x1,y1) "
+            "or an input with alpha"
         )
     if method != "alpha" and frac > MAX_FOREGROUND_FRAC:
         raise NoForeground(
             f"could not separate the object from the background in {source_name!r}: the mask "
-            f"covers {frac:.0%} of the frame (is the background uniform?)"
+            f"covers {frac:.0%} of the frame (mask method {method!r}: {choice.reason}); give a "
+            "box around the object: --set preprocess.box=x0,y0,x1,y1"
         )
     warnings = []
     if not (alphas[0] > 0.5).any():
@@ -212,12 +320,20 @@ def preprocess_frames(
         scale=R / box[2],
         resolution=R,
         mask_method=method,
+        mask_reason=choice.reason,
+        mask_details=choice.details,
         background_rgb=bg,
         touches_border=touches,
         object_radius=cfg.object_radius,
         warnings=warnings,
     )
-    return PreprocessResult(frames, record)
+    preview = mask_preview(
+        decoded.frames,
+        alphas,
+        box=cfg.box if method == "prompt" else None,
+        box_frame=cfg.prompt_frame,
+    )
+    return PreprocessResult(frames, record, preview)
 
 
 def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> PreprocessResult:
@@ -239,7 +355,15 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> Preprocess
     if ctx.should_stop():
         raise StageInterrupted(ctx.stage, 0)
     ctx.report(1, 3, {})
-    result = preprocess_frames(decoded, cfg, Path(inputs.input_path).name, ctx)
+    result = preprocess_frames(
+        decoded,
+        cfg,
+        Path(inputs.input_path).name,
+        ctx,
+        progress=lambda done, n: ctx.log(f"prompt masks: {done}/{n} frames"),
+    )
+    rec = result.record
+    ctx.log(f"masks: {rec.mask_method} ({rec.mask_reason})", logging.INFO)
     if ctx.should_stop():
         raise StageInterrupted(ctx.stage, 0)
     ctx.report(2, 3, {})

@@ -91,7 +91,8 @@ def test_alpha_input_masks_match_ground_truth(tmp_path, si):
     src = si.write_pngs(tmp_path / "rgba", rgba)
     cfg = preset().with_overrides(["preprocess.n_frames=3", "preprocess.resolution=64"])
     decoded = read_frames(src, 3)
-    alphas, method, _ = preprocess.compute_masks(decoded, cfg.preprocess)
+    choice = preprocess.compute_masks(decoded, cfg.preprocess)
+    alphas, method = choice.alphas, choice.method
     assert method == "alpha"
     for a, m in zip(alphas, masks):
         assert si.iou(a > 0.5, m) == 1.0

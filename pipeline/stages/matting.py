@@ -1,0 +1,563 @@
+"""Local matting models (image -> alpha), their sidecar layout files, and a registry by name.
+
+A model is a local file only, never downloaded: an exported program ``.pt2``
+(``torch.export.save``), TorchScript ``.pt``/``.pth``/``.ts``, or ONNX ``.onnx`` (needs
+onnxruntime). An optional sidecar JSON next to it, ``<model file>.json`` (``rvm.onnx.json``),
+describes the layout the model expects (:class:`MattingSpec`); without one the defaults apply:
+RGB in [0, 1], ``[N, 3, H, W]``, the long side capped at 1024 px, one alpha channel out.
+
+:meth:`MattingModel.predict` runs ``batch`` frames of the same size per model call; a model
+whose ONNX / ``torch.export`` input has a static batch dimension gets exactly that many
+(padded), and static spatial dimensions fix the input size. Every failure is
+:class:`~pipeline.stages.errors.MattingUnavailable` whose message names the model by its file
+name only (job errors never show server paths).
+
+The service picks models by name: :func:`parse_registry` reads ``name=path[,name=path...]``
+and :func:`resolve_model` maps a requested name to its file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from pipeline.stages.errors import MattingUnavailable
+
+log = logging.getLogger(__name__)
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+_MAX_EXC_CHARS = 400
+
+
+# --------------------------------------------------------------------------- sidecar spec
+
+
+@dataclass(frozen=True)
+class MattingSpec:
+    """How to feed a matting model and read its alpha (the sidecar ``<model>.json``).
+
+    ``input_size``: ``None`` keeps the aspect ratio with the long side capped at
+    ``max_side`` (never upscaled), else the exact ``(H, W)`` fed to the model.
+    ``size_multiple``: with ``input_size`` ``None``, round each side to a multiple of it
+    (nets that need sides divisible by 32). Pixels are scaled to ``input_range``, then
+    ``(x - mean) / std`` per channel (in ``channels`` order). ``output`` ``logits`` is passed
+    through a sigmoid. ``output_index`` picks one output of a multi-output model,
+    ``output_channel`` one channel of a multi-channel output. ``batch``: most frames per call.
+    """
+
+    input_size: tuple[int, int] | None = None
+    max_side: int = 1024
+    size_multiple: int = 1
+    channels: Literal["rgb", "bgr"] = "rgb"
+    input_range: Literal["0-1", "0-255"] = "0-1"
+    mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    std: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    layout: Literal["nchw", "nhwc"] = "nchw"
+    output: Literal["alpha", "logits"] = "alpha"
+    output_index: int = 0
+    output_channel: int = 0
+    batch: int = 4
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "sidecar") -> MattingSpec:
+        """Validate a parsed sidecar; any unknown key or bad value is MattingUnavailable
+        naming ``source`` and the key."""
+        if not isinstance(data, Mapping):
+            raise MattingUnavailable(f"{source}: must be a JSON object, got {type(data).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(str(k) for k in data if k not in known)
+        if unknown:
+            raise MattingUnavailable(
+                f"{source}: unknown key(s) {', '.join(map(repr, unknown))}; "
+                f"allowed: {', '.join(sorted(known))}"
+            )
+        kw: dict[str, Any] = {}
+        for key, value in data.items():
+            kw[key] = _PARSERS[key](source, key, value)
+        return cls(**kw)
+
+    def target_size(self, h: int, w: int) -> tuple[int, int]:
+        """(H, W) fed to the model for a frame of ``h`` x ``w`` pixels."""
+        if self.input_size is not None:
+            return self.input_size
+        s = min(1.0, self.max_side / max(h, w))
+        m = self.size_multiple
+        return (max(m, round(h * s / m) * m), max(m, round(w * s / m) * m))
+
+
+def _bad(source: str, key: str, value: Any, want: str) -> MattingUnavailable:
+    shown = repr(value)
+    if len(shown) > 80:
+        shown = shown[:77] + "..."
+    return MattingUnavailable(f"{source}: key {key!r} must be {want}, got {shown}")
+
+
+def _int(source: str, key: str, value: Any, lo: int, hi: int | None = None) -> int:
+    ok = isinstance(value, int) and not isinstance(value, bool)
+    if not ok or value < lo or (hi is not None and value > hi):
+        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        raise _bad(source, key, value, f"an integer {rng}")
+    return int(value)
+
+
+def _choice(*options: str) -> Any:
+    def parse(source: str, key: str, value: Any) -> str:
+        if not isinstance(value, str) or value.lower() not in options:
+            raise _bad(source, key, value, "one of " + ", ".join(map(repr, options)))
+        return value.lower()
+
+    return parse
+
+
+def _floats3(positive: bool) -> Any:
+    def parse(source: str, key: str, value: Any) -> tuple[float, float, float]:
+        want = "a list of 3 " + ("positive numbers" if positive else "numbers")
+        if not isinstance(value, list | tuple) or len(value) != 3:
+            raise _bad(source, key, value, want)
+        out = []
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise _bad(source, key, value, want)
+            if positive and v <= 0:
+                raise _bad(source, key, value, want)
+            out.append(float(v))
+        return (out[0], out[1], out[2])
+
+    return parse
+
+
+def _input_size(source: str, key: str, value: Any) -> tuple[int, int] | None:
+    want = "null, an integer >= 1, or [H, W] integers >= 1"
+    if value is None:
+        return None
+    if isinstance(value, int) and not isinstance(value, bool):
+        s = _int(source, key, value, 1, 16384)
+        return (s, s)
+    if isinstance(value, list | tuple) and len(value) == 2:
+        if all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 16384 for v in value):
+            return (int(value[0]), int(value[1]))
+    raise _bad(source, key, value, want)
+
+
+_PARSERS: dict[str, Any] = {
+    "input_size": _input_size,
+    "max_side": lambda s, k, v: _int(s, k, v, 8, 16384),
+    "size_multiple": lambda s, k, v: _int(s, k, v, 1, 1024),
+    "channels": _choice("rgb", "bgr"),
+    "input_range": _choice("0-1", "0-255"),
+    "mean": _floats3(positive=False),
+    "std": _floats3(positive=True),
+    "layout": _choice("nchw", "nhwc"),
+    "output": _choice("alpha", "logits"),
+    "output_index": lambda s, k, v: _int(s, k, v, 0),
+    "output_channel": lambda s, k, v: _int(s, k, v, 0),
+    "batch": lambda s, k, v: _int(s, k, v, 1, 1024),
+}
+
+
+def sidecar_path(model_path: str | Path) -> Path:
+    """``<model file>.json`` next to the model (``rvm.onnx`` -> ``rvm.onnx.json``)."""
+    p = Path(model_path).expanduser()
+    return p.with_name(p.name + ".json")
+
+
+def load_spec(model_path: str | Path) -> MattingSpec:
+    """The model's :class:`MattingSpec` from its sidecar, or the defaults without one."""
+    side = sidecar_path(model_path)
+    if not side.is_file():
+        return MattingSpec()
+    try:
+        data = json.loads(side.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MattingUnavailable(
+            f"cannot read matting sidecar {side.name}: {_scrub(str(exc), side)}"
+        ) from exc
+    return MattingSpec.from_dict(data, source=f"matting sidecar {side.name}")
+
+
+def _scrub(msg: str, path: Path) -> str:
+    """An exception's text without the server's directories, shortened."""
+    files = {path, path.absolute()}
+    try:
+        files.add(path.resolve())
+    except OSError:
+        pass
+    repl = {str(p): path.name for p in files}
+    for p in files:
+        if len(str(p.parent)) > 1:
+            repl.setdefault(str(p.parent), "<dir>")
+    for text in sorted(repl, key=len, reverse=True):
+        msg = msg.replace(text, repl[text])
+    msg = " ".join(msg.split())
+    return msg if len(msg) <= _MAX_EXC_CHARS else msg[: _MAX_EXC_CHARS - 3] + "..."
+
+
+# --------------------------------------------------------------------------- model
+
+
+_ORT_DTYPES: dict[str, Any] = {
+    "tensor(float)": np.float32,
+    "tensor(float16)": np.float16,
+    "tensor(double)": np.float64,
+    "tensor(uint8)": np.uint8,
+}
+
+
+def _check_rgb(name: str, img: Any) -> None:
+    if not isinstance(img, np.ndarray) or img.ndim != 3 or img.shape[2] not in (3, 4):
+        shape = getattr(img, "shape", type(img).__name__)
+        raise ValueError(f"{name} must be an [H, W, 3|4] array, got {shape}")
+    if img.dtype != np.uint8 and not np.issubdtype(img.dtype, np.floating):
+        raise ValueError(f"{name} must be uint8 or float in [0, 1], got {img.dtype}")
+
+
+def _as_float_rgb(img: np.ndarray) -> np.ndarray:
+    rgb = img[..., :3]
+    return rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float32)
+
+
+class MattingModel:
+    """A local matting model: torch.export (.pt2), TorchScript (.pt/.pth/.ts) or ONNX.
+
+    ``spec`` defaults to the sidecar (:func:`load_spec`); ``max_side`` overrides its
+    ``max_side``.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        max_side: int | None = None,
+        *,
+        spec: MattingSpec | None = None,
+    ) -> None:
+        self.path = Path(path).expanduser()
+        self.name = self.path.name
+        if not self.path.is_file():
+            raise MattingUnavailable(
+                f"matting model {self.name!r} is not a file (models are never downloaded; "
+                "give a local TorchScript, torch.export or ONNX file)"
+            )
+        spec = load_spec(self.path) if spec is None else spec
+        if max_side is not None:
+            spec = dataclasses.replace(spec, max_side=int(max_side))
+        self.spec = spec
+        # static input dims read from the model: batch, and (H, W) when both are fixed
+        static_batch: int | None = None
+        static_hw: tuple[int, int] | None = None
+        suffix = self.path.suffix.lower()
+        if suffix == ".onnx":
+            static_batch, static_hw = self._load_onnx()
+            self._kind = "onnx"
+        elif suffix == ".pt2":
+            static_batch, static_hw = self._load_export()
+            self._kind = "torch"
+        else:
+            self._load_torchscript()
+            self._kind = "torch"
+        if static_hw is not None:
+            if spec.input_size is not None and spec.input_size != static_hw:
+                raise MattingUnavailable(
+                    f"matting model {self.name}: sidecar input_size {list(spec.input_size)} "
+                    f"but the model's input is fixed at {list(static_hw)}"
+                )
+            self.spec = spec = dataclasses.replace(spec, input_size=static_hw)
+        self._fixed_batch = static_batch
+        self._batch = static_batch if static_batch is not None else spec.batch
+
+    @property
+    def max_side(self) -> int:
+        return self.spec.max_side
+
+    @property
+    def batch(self) -> int:
+        """Frames per model call."""
+        return self._batch
+
+    # ---------------------------------------------------------------- loading
+
+    def _fail(self, what: str, exc: BaseException) -> MattingUnavailable:
+        return MattingUnavailable(f"{what}: {_scrub(str(exc), self.path)}")
+
+    def _load_onnx(self) -> tuple[int | None, tuple[int, int] | None]:
+        try:
+            import onnxruntime as ort
+        except ImportError as exc:
+            raise MattingUnavailable(
+                f"{self.name} is an ONNX model but onnxruntime is not installed"
+            ) from exc
+        avail = ort.get_available_providers()
+        providers = [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in avail]
+        try:
+            self._session = ort.InferenceSession(str(self.path), providers=providers or avail)
+        except Exception as exc:  # noqa: BLE001 - any loader failure is the same error
+            raise self._fail(f"cannot load ONNX model {self.name}", exc) from exc
+        inputs = self._session.get_inputs()
+        if len(inputs) != 1:
+            names = ", ".join(i.name for i in inputs)
+            raise MattingUnavailable(
+                f"matting model {self.name} has {len(inputs)} inputs ({names}); only models "
+                "with one image input are supported"
+            )
+        inp = inputs[0]
+        self._input_name = inp.name
+        if inp.type not in _ORT_DTYPES:
+            raise MattingUnavailable(
+                f"matting model {self.name}: unsupported input type {inp.type}"
+            )
+        self._input_dtype = _ORT_DTYPES[inp.type]
+        return self._static_dims(list(inp.shape))
+
+    def _load_export(self) -> tuple[int | None, tuple[int, int] | None]:
+        import torch
+
+        try:
+            program = torch.export.load(str(self.path))
+            self._module = program.module()
+        except Exception as exc:  # noqa: BLE001
+            raise self._fail(f"cannot load {self.name} as a torch.export program", exc) from exc
+        self._input_dtype = np.float32
+        users = list(program.graph_signature.user_inputs)
+        if len(users) != 1:
+            raise MattingUnavailable(
+                f"matting model {self.name} has {len(users)} inputs; only models with one "
+                "image input are supported"
+            )
+        for node in program.graph.nodes:
+            if node.op == "placeholder" and node.name == users[0]:
+                val = node.meta.get("val")
+                if val is not None and hasattr(val, "shape"):
+                    return self._static_dims(list(val.shape))
+        return None, None
+
+    def _load_torchscript(self) -> None:
+        import warnings
+
+        import torch
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                self._module = torch.jit.load(str(self.path), map_location="cpu").eval()
+        except Exception as exc:  # noqa: BLE001
+            raise self._fail(f"cannot load {self.name} as a TorchScript model", exc) from exc
+        self._input_dtype = np.float32
+
+    def _static_dims(self, shape: list[Any]) -> tuple[int | None, tuple[int, int] | None]:
+        """(static batch, static (H, W)) from a model's declared input shape; checks that a
+        fixed channel dimension is 3 where ``layout`` puts it."""
+        if len(shape) != 4:
+            raise MattingUnavailable(
+                f"matting model {self.name}: input must be 4-D [N, C, H, W] or [N, H, W, C], "
+                f"the model declares {len(shape)}-D"
+            )
+
+        def fixed(d: Any) -> int | None:
+            return int(d) if isinstance(d, int) and not isinstance(d, bool) and d > 0 else None
+
+        dims = [fixed(d) for d in shape]
+        c_ax, h_ax, w_ax = (1, 2, 3) if self.spec.layout == "nchw" else (3, 1, 2)
+        if dims[c_ax] is not None and dims[c_ax] != 3:
+            other = "nhwc" if self.spec.layout == "nchw" else "nchw"
+            hint = ""
+            if dims[4 - c_ax] == 3:
+                hint = f' (it looks {other}: set "layout": "{other}" in {self.name}.json)'
+            raise MattingUnavailable(
+                f"matting model {self.name}: input has {dims[c_ax]} channels where layout "
+                f"{self.spec.layout!r} expects 3{hint}"
+            )
+        h, w = dims[h_ax], dims[w_ax]
+        return dims[0], ((h, w) if h is not None and w is not None else None)
+
+    # ---------------------------------------------------------------- inference
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        """Alpha float32 [H, W] in [0, 1] for one RGB(A) frame."""
+        return self.predict([img])[0]
+
+    def predict(self, frames: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """Alpha float32 [H, W] in [0, 1] per RGB(A) frame (uint8, or float in [0, 1]), each
+        at its frame's own size; frames that map to the same model input size are stacked,
+        ``batch`` per model call."""
+        for i, f in enumerate(frames):
+            _check_rgb(f"frames[{i}]", f)
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, f in enumerate(frames):
+            groups.setdefault(self.spec.target_size(*f.shape[:2]), []).append(i)
+        out: list[np.ndarray | None] = [None] * len(frames)
+        for size, idx in groups.items():
+            start = 0
+            while start < len(idx):
+                chunk = idx[start : start + self._batch]
+                try:
+                    alphas = self._run_chunk([frames[i] for i in chunk], size)
+                except MattingUnavailable:
+                    if len(chunk) == 1 or self._fixed_batch is not None:
+                        raise
+                    # a model traced with batch 1 (TorchScript cannot tell us): go one by one
+                    log.warning(
+                        "matting model %s failed on a batch of %d; running one frame per call",
+                        self.name,
+                        len(chunk),
+                    )
+                    self._batch = 1
+                    continue
+                for i, a in zip(chunk, alphas, strict=True):
+                    out[i] = a
+                start += len(chunk)
+        return [a for a in out if a is not None]
+
+    def _prepare(self, frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        import cv2
+
+        sp = self.spec
+        rgb = _as_float_rgb(frame)
+        h, w = rgb.shape[:2]
+        th, tw = size
+        if (th, tw) != (h, w):
+            interp = cv2.INTER_AREA if th * tw < h * w else cv2.INTER_LINEAR
+            rgb = cv2.resize(rgb, (tw, th), interpolation=interp)
+        if sp.channels == "bgr":
+            rgb = rgb[..., ::-1]
+        if sp.input_range == "0-255":
+            rgb = rgb * np.float32(255.0)
+        if sp.mean != (0.0, 0.0, 0.0) or sp.std != (1.0, 1.0, 1.0):
+            rgb = (rgb - np.asarray(sp.mean, np.float32)) / np.asarray(sp.std, np.float32)
+        return rgb.astype(np.float32, copy=False)
+
+    def _run_chunk(self, chunk: Sequence[np.ndarray], size: tuple[int, int]) -> list[np.ndarray]:
+        import cv2
+
+        sp = self.spec
+        x = np.stack([self._prepare(f, size) for f in chunk])  # [n, H, W, 3]
+        n = len(chunk)
+        if self._fixed_batch is not None and self._fixed_batch > n:
+            x = np.concatenate([x, np.repeat(x[-1:], self._fixed_batch - n, axis=0)])
+        if sp.layout == "nchw":
+            x = x.transpose(0, 3, 1, 2)
+        if self._input_dtype == np.uint8:
+            x = np.clip(np.rint(x), 0, 255)
+        x = np.ascontiguousarray(x, dtype=self._input_dtype)
+        outputs = self._forward(x)
+        if sp.output_index >= len(outputs):
+            raise MattingUnavailable(
+                f"matting model {self.name} has {len(outputs)} output(s); sidecar "
+                f"output_index is {sp.output_index}"
+            )
+        y = self._alpha_maps(np.asarray(outputs[sp.output_index]), len(x), size)[:n]
+        if sp.output == "logits":
+            from scipy.special import expit
+
+            y = expit(y)
+        if np.isnan(y).any():
+            raise MattingUnavailable(f"matting model {self.name} returned NaN")
+        res = []
+        for f, a in zip(chunk, y, strict=True):
+            h, w = f.shape[:2]
+            a = np.ascontiguousarray(a, dtype=np.float32)
+            if a.shape != (h, w):
+                a = cv2.resize(a, (w, h), interpolation=cv2.INTER_LINEAR)
+            res.append(np.clip(a, 0.0, 1.0).astype(np.float32, copy=False))
+        return res
+
+    def _forward(self, x: np.ndarray) -> list[Any]:
+        try:
+            if self._kind == "onnx":
+                return list(self._session.run(None, {self._input_name: x}))
+            import torch
+
+            with torch.no_grad():
+                y = self._module(torch.from_numpy(x))
+            if isinstance(y, Mapping):
+                y = list(y.values())
+            if not isinstance(y, tuple | list):
+                y = [y]
+            return [t.detach().cpu().float().numpy() if hasattr(t, "detach") else t for t in y]
+        except Exception as exc:  # noqa: BLE001
+            raise self._fail(f"matting model {self.name} failed", exc) from exc
+
+    def _alpha_maps(self, y: np.ndarray, n: int, size: tuple[int, int]) -> np.ndarray:
+        """[n, h, w] from a model output [n, C, h, w] / [n, h, w, C] / [n, h, w] / [h, w]."""
+        shape = y.shape
+        bad = MattingUnavailable(
+            f"matting model {self.name} must return alpha as [N, 1, H, W], [N, H, W, 1] or "
+            f"[N, H, W] for N = {n}, got shape {tuple(shape)}"
+        )
+        if y.ndim == 2 and n == 1:
+            maps = y[None]
+        elif y.ndim == 3 and shape[0] == n:
+            maps = y
+        elif y.ndim == 4 and shape[0] == n:
+            # channel axis follows ``layout`` unless only the other reading matches the input
+            c_ax = 1 if self.spec.layout == "nchw" else 3
+            other = 4 - c_ax
+            spatial = tuple(d for a, d in enumerate(shape[1:], 1) if a != c_ax)
+            spatial_other = tuple(d for a, d in enumerate(shape[1:], 1) if a != other)
+            if spatial != size and spatial_other == size:
+                c_ax = other
+            ch = self.spec.output_channel
+            if ch >= shape[c_ax]:
+                raise MattingUnavailable(
+                    f"matting model {self.name} returns {shape[c_ax]} channel(s) (shape "
+                    f"{tuple(shape)}); sidecar output_channel is {ch}"
+                )
+            maps = np.take(y, ch, axis=c_ax)
+        else:
+            raise bad
+        # a map at another resolution is fine (resized back), but not at another aspect ratio
+        # (a flattened or transposed output)
+        oh, ow = maps.shape[1:]
+        if min(oh, ow) < 1 or abs(math.log((oh / size[0]) / (ow / size[1]))) > math.log(2.0):
+            raise bad
+        return maps
+
+
+# --------------------------------------------------------------------------- registry
+
+
+def parse_registry(text: str) -> dict[str, Path]:
+    """``name=path[,name=path...]`` -> {name: path}. Names match ``[A-Za-z0-9._-]{1,64}``;
+    whitespace around items is ignored, as are empty items; paths cannot contain commas.
+    A bad or duplicate name, or an item without ``=path``, is ValueError."""
+    out: dict[str, Path] = {}
+    for pos, raw in enumerate((text or "").split(","), 1):
+        item = raw.strip()
+        if not item:
+            continue
+        name, sep, path = item.partition("=")
+        name, path = name.strip(), path.strip()
+        if not sep or not path:
+            raise ValueError(f"matting registry item {pos} ({name or item!r}) must be name=path")
+        if not _NAME_RE.match(name):
+            raise ValueError(
+                f"matting registry item {pos}: bad model name {name!r} (1-64 of A-Z a-z 0-9 . _ -)"
+            )
+        if name in out:
+            raise ValueError(f"matting registry: duplicate model name {name!r}")
+        out[name] = Path(path).expanduser()
+    return out
+
+
+def available(registry: Mapping[str, Path]) -> list[str]:
+    """The registered model names, sorted."""
+    return sorted(registry)
+
+
+def resolve_model(name: str, registry: Mapping[str, Path]) -> Path:
+    """The file of the model registered as ``name``; MattingUnavailable for an unknown name
+    (the message lists the registered names, never their paths)."""
+    if isinstance(name, str) and name in registry:
+        return Path(registry[name])
+    shown = name if isinstance(name, str) else str(name)
+    if len(shown) > 64:
+        shown = shown[:61] + "..."
+    names = ", ".join(available(registry)) or "none"
+    raise MattingUnavailable(f"unknown matting model {shown!r}; registered: {names}")

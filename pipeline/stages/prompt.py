@@ -1,0 +1,411 @@
+"""Masks from a user prompt: a box (and optional foreground/background points) on one frame.
+
+On the prompt frame the mask comes from OpenCV GrabCut initialised with the box (points are
+hard labels). It is then **propagated** frame by frame, forwards and backwards, over the
+sampled frames:
+
+1. dense optical flow from the new frame to the previous one (DIS, ``pipeline.tracking``),
+   with a forward-backward check, warps the previous mask into the new frame;
+2. a trimap from the warped mask (sure foreground = warped and eroded where the flow is
+   consistent, sure background = far outside it, a band in between that GrabCut decides)
+   drives a per-frame GrabCut, whose colour models come from this frame's trimap, so a
+   moving background is re-learned;
+3. a **consistency check** stops drift: a refinement that disagrees with the warped mask
+   (IoU below ``min_iou``) or changes the area by more than ``max_area_change`` is not
+   taken; the warped mask is kept, and the frame is reported as ``held``.
+
+Everything runs at a working scale (long side ``max_side`` px) and the masks are resized
+back. Coordinates are source pixels, ``x`` right and ``y`` down; a box is
+``(x0, y0, x1, y1)`` with exclusive ends.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from pipeline.stages.errors import NoForeground, PromptOutsideFrame
+from pipeline.stages.masks import largest_component
+from pipeline.tracking.flow import dense_flow
+
+log = logging.getLogger(__name__)
+
+Box = tuple[int, int, int, int]
+Point = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class Prompt:
+    """A box and/or points on sampled frame ``frame`` (source pixel coordinates)."""
+
+    box: Box | None = None
+    fg_points: tuple[Point, ...] = ()
+    bg_points: tuple[Point, ...] = ()
+    frame: int = 0
+
+    def __post_init__(self) -> None:
+        if self.box is None and not self.fg_points:
+            raise ValueError("a prompt needs a box or at least one foreground point")
+
+
+@dataclass
+class PromptResult:
+    alphas: list[np.ndarray]  # float32 [H, W] per frame, 0/1
+    held: list[int] = field(default_factory=list)  # frames whose refinement was rejected
+    ious: list[float] = field(default_factory=list)  # refined vs warped, per frame (1 = key)
+
+
+def check_prompt(prompt: Prompt, width: int, height: int, n_frames: int | None = None) -> None:
+    """Raise :class:`PromptOutsideFrame` unless the prompt lies inside a W x H frame."""
+    if prompt.box is not None:
+        x0, y0, x1, y1 = prompt.box
+        if not (x1 > x0 and y1 > y0):
+            raise PromptOutsideFrame(f"box {prompt.box} is empty (need x1 > x0 and y1 > y0)")
+        if x0 < 0 or y0 < 0 or x1 > width or y1 > height:
+            raise PromptOutsideFrame(
+                f"box {prompt.box} is outside the {width}x{height} frame "
+                f"(x in [0, {width}], y in [0, {height}], ends exclusive)"
+            )
+        if (x1 - x0) < 4 or (y1 - y0) < 4:
+            raise PromptOutsideFrame(f"box {prompt.box} is smaller than 4 px on a side")
+    for kind, pts in (("foreground", prompt.fg_points), ("background", prompt.bg_points)):
+        for x, y in pts:
+            if not (0 <= x < width and 0 <= y < height):
+                raise PromptOutsideFrame(
+                    f"{kind} point ({x}, {y}) is outside the {width}x{height} frame"
+                )
+    if n_frames is not None and not 0 <= prompt.frame < n_frames:
+        raise PromptOutsideFrame(
+            f"prompt frame {prompt.frame} is not one of the {n_frames} sampled frames"
+        )
+
+
+def _disk(r: int) -> np.ndarray:
+    y, x = np.mgrid[-r : r + 1, -r : r + 1]
+    return x * x + y * y <= r * r + r
+
+
+def _to_u8(img: np.ndarray) -> np.ndarray:
+    rgb = img[..., :3]
+    if rgb.dtype == np.uint8:
+        return np.ascontiguousarray(rgb)
+    return np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _grabcut(rgb_u8: np.ndarray, gc: np.ndarray, rect: Box | None, iters: int) -> np.ndarray | None:
+    import cv2
+
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    bgr = np.ascontiguousarray(rgb_u8[..., ::-1])
+    try:
+        if rect is not None:
+            x0, y0, x1, y1 = rect
+            cv2.grabCut(bgr, gc, (x0, y0, x1 - x0, y1 - y0), bgd, fgd, 1, cv2.GC_INIT_WITH_RECT)
+            mode = cv2.GC_EVAL
+            iters = max(iters - 1, 0)
+        else:
+            mode = cv2.GC_INIT_WITH_MASK
+        if iters > 0:
+            cv2.grabCut(bgr, gc, None, bgd, fgd, iters, mode)  # type: ignore[call-overload]
+    except cv2.error as exc:  # degenerate colour models (e.g. a one-colour band)
+        log.debug("GrabCut failed: %s", exc)
+        return None
+    return (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+
+
+def _stamp(gc: np.ndarray, pts: Sequence[Point], value: int, r: int, scale: float) -> None:
+    h, w = gc.shape
+    d = _disk(r)
+    for x, y in pts:
+        cx, cy = int(round(x * scale)), int(round(y * scale))
+        ys, xs = np.nonzero(d)
+        ys, xs = ys + cy - r, xs + cx - r
+        ok = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
+        gc[ys[ok], xs[ok]] = value
+
+
+def motion_seeds(
+    rgb_k: np.ndarray, rgb_n: np.ndarray, rect: Box, min_px: float = 1.5
+) -> np.ndarray:
+    """Pixels inside ``rect`` that move against the background between frames k and n.
+
+    The background motion is a homography fitted (RANSAC) to the flow outside the box, so a
+    still or a panning camera both work; a pixel is a seed where its flow is
+    forward-backward consistent and differs from the background's by more than
+    ``max(min_px, 4 x the background's own median residual)``. Parts of a deforming object
+    that do not move give no seeds; they are left to GrabCut.
+    """
+    import cv2
+
+    h, w = rgb_k.shape[:2]
+    x0, y0, x1, y1 = rect
+    f_kn = dense_flow(rgb_k, rgb_n, "dis_medium")
+    f_nk = dense_flow(rgb_n, rgb_k, "dis_medium")
+    ok = _fb_ok(f_kn, f_nk, tol=1.0)
+    inside = np.zeros((h, w), bool)
+    inside[y0:y1, x0:x1] = True
+    gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
+    pts = np.stack([gx, gy], -1)
+    out_sel = ~inside & ok
+    out_sel[::1, :] &= ((np.arange(w) % 3) == 0)[None, :]
+    out_sel &= ((np.arange(h) % 3) == 0)[:, None]
+    src = pts[out_sel]
+    if len(src) < 20:
+        return np.zeros((h, w), bool)
+    dst = src + f_kn[out_sel]
+    hom, _ = cv2.findHomography(src, dst, cv2.RANSAC, 1.0)
+    if hom is None:
+        return np.zeros((h, w), bool)
+    pred = cv2.perspectiveTransform(pts.reshape(-1, 1, 2), hom).reshape(h, w, 2) - pts
+    resid = np.linalg.norm(f_kn - pred, axis=-1)
+    thr = max(min_px, 4.0 * float(np.median(resid[out_sel])))
+    seeds = inside & ok & (resid > thr)
+    # DIS spreads motion a few px onto the still background next to the object: erode
+    seeds = ndimage.binary_erosion(ndimage.binary_opening(seeds, _disk(1)), _disk(3))
+    return seeds
+
+
+def key_mask(
+    rgb_u8: np.ndarray,
+    prompt: Prompt,
+    scale: float,
+    iters: int = 5,
+    seeds: np.ndarray | None = None,
+) -> np.ndarray:
+    """The prompt frame's mask (working scale) from GrabCut seeded by the box and points
+    (and ``seeds``: extra sure-foreground pixels, e.g. from :func:`motion_seeds`)."""
+    import cv2
+
+    h, w = rgb_u8.shape[:2]
+    r = max(1, int(round(0.01 * min(h, w))))
+    gc = np.full((h, w), cv2.GC_BGD, np.uint8)
+    rect = None
+    if prompt.box is not None:
+        x0, y0, x1, y1 = prompt.box
+        rect = (
+            max(0, int(np.floor(x0 * scale))),
+            max(0, int(np.floor(y0 * scale))),
+            min(w, int(np.ceil(x1 * scale))),
+            min(h, int(np.ceil(y1 * scale))),
+        )
+    else:  # points only: the points' neighbourhood is probable foreground
+        gc[:] = cv2.GC_PR_BGD
+    if seeds is not None and rect is not None:
+        x0, y0, x1, y1 = rect
+        inbox = np.zeros_like(seeds)
+        inbox[y0:y1, x0:x1] = True
+        gc[seeds & inbox] = cv2.GC_FGD
+    _stamp(gc, prompt.fg_points, cv2.GC_FGD, r, scale)
+    bg_pts = np.zeros((h, w), bool)
+    if prompt.bg_points:
+        tmp = np.zeros((h, w), np.uint8)
+        _stamp(tmp, prompt.bg_points, 1, r, scale)
+        bg_pts = tmp > 0
+    if rect is not None and ((gc == cv2.GC_FGD).any() or bg_pts.any()):
+        # Rect initialisation overwrites the mask, so with points: build the rect labels
+        # by hand and initialise from the mask instead.
+        x0, y0, x1, y1 = rect
+        lab = np.full((h, w), cv2.GC_BGD, np.uint8)
+        lab[y0:y1, x0:x1] = cv2.GC_PR_FGD
+        lab[gc == cv2.GC_FGD] = cv2.GC_FGD
+        gc, rect = lab, None
+    gc[bg_pts] = cv2.GC_BGD
+    m = _grabcut(rgb_u8, gc, rect, iters)
+    if m is None or not m.any():
+        raise NoForeground(
+            "GrabCut found no object inside the prompt box; draw the box tightly around the "
+            "object or add a foreground point"
+        )
+    m = _clean(m, prompt, scale)
+    if not m.any():
+        raise NoForeground("the prompt's mask is empty after clean-up; check the box")
+    return m
+
+
+def _clean(m: np.ndarray, prompt: Prompt | None = None, scale: float = 1.0) -> np.ndarray:
+    """Open, then keep the components of at least 10 % of the largest one. No closing and
+    no hole filling: a gap that closes for a frame (two legs crossing) must open again."""
+    radius = max(1, int(round(0.006 * min(m.shape))))
+    out = ndimage.binary_opening(m, _disk(radius))
+    lab, n = ndimage.label(out)
+    if n > 1:
+        sizes = ndimage.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
+        out = np.isin(lab, np.flatnonzero(sizes >= 0.1 * sizes.max()) + 1)
+    if not out.any():
+        out = largest_component(m)
+    if prompt is not None and prompt.fg_points:
+        # keep every component that holds a foreground point, not only the largest
+        lab, _ = ndimage.label(m)
+        for x, y in prompt.fg_points:
+            yy = min(m.shape[0] - 1, int(round(y * scale)))
+            xx = min(m.shape[1] - 1, int(round(x * scale)))
+            if lab[yy, xx] > 0:
+                out |= lab == lab[yy, xx]
+    return out
+
+
+def _warp(mask: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """Sample ``mask`` (float, frame s) at ``x + flow`` (flow from frame t to s)."""
+    import cv2
+
+    h, w = mask.shape
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return cv2.remap(
+        mask.astype(np.float32),
+        gx + flow[..., 0],
+        gy + flow[..., 1],
+        interpolation=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0.0,
+    )
+
+
+def _fb_ok(flow_ts: np.ndarray, flow_st: np.ndarray, tol: float) -> np.ndarray:
+    """Pixels of frame t whose flow to s comes back (forward-backward error <= tol px)."""
+    import cv2
+
+    h, w = flow_ts.shape[:2]
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    back = cv2.remap(
+        flow_st,
+        gx + flow_ts[..., 0],
+        gy + flow_ts[..., 1],
+        interpolation=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    err = np.linalg.norm(flow_ts + back, axis=-1)
+    return err <= tol
+
+
+def refine_frame(
+    rgb_u8: np.ndarray,
+    warped: np.ndarray,
+    consistent: np.ndarray,
+    band: int,
+    iters: int = 3,
+) -> np.ndarray | None:
+    """GrabCut on one frame from the trimap of a warped mask (working scale)."""
+    import cv2
+
+    hard = warped > 0.5
+    if not hard.any():
+        return None
+    sure_fg = ndimage.binary_erosion(hard, _disk(band)) & consistent & (warped > 0.9)
+    near = ndimage.binary_dilation(hard, _disk(2 * band))
+    gc = np.full(hard.shape, cv2.GC_BGD, np.uint8)
+    gc[near] = cv2.GC_PR_BGD
+    # Warped-in pixels whose flow fails the forward-backward check are mostly disoccluded
+    # background (the object moved off them): GrabCut decides them with a background prior.
+    gc[hard & consistent] = cv2.GC_PR_FGD
+    gc[sure_fg] = cv2.GC_FGD
+    m = _grabcut(rgb_u8, gc, None, iters)
+    if m is None or not m.any():
+        return None
+    return _clean(m)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    u = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / u) if u else 1.0
+
+
+def prompt_masks(
+    frames: Sequence[np.ndarray],
+    box: Box | None = None,
+    frame: int = 0,
+    fg_points: Sequence[Point] = (),
+    bg_points: Sequence[Point] = (),
+    *,
+    max_side: int = 480,
+    min_iou: float = 0.75,
+    max_area_change: float = 0.35,
+    progress=None,
+) -> list[np.ndarray]:
+    """Per-frame float32 alphas [H, W] for ``frames`` from a prompt on ``frames[frame]``."""
+    return propagate_prompt(
+        frames,
+        Prompt(box, tuple(map(tuple, fg_points)), tuple(map(tuple, bg_points)), frame),  # type: ignore[arg-type]
+        max_side=max_side,
+        min_iou=min_iou,
+        max_area_change=max_area_change,
+        progress=progress,
+    ).alphas
+
+
+def propagate_prompt(
+    frames: Sequence[np.ndarray],
+    prompt: Prompt,
+    *,
+    max_side: int = 480,
+    min_iou: float = 0.75,
+    max_area_change: float = 0.35,
+    progress=None,
+) -> PromptResult:
+    """Key-frame GrabCut + flow propagation with per-frame refinement; see the module doc."""
+    import cv2
+
+    if not frames:
+        raise ValueError("no frames")
+    h, w = frames[0].shape[:2]
+    if any(f.shape[:2] != (h, w) for f in frames):
+        raise ValueError("all frames must have one size")
+    check_prompt(prompt, w, h, len(frames))
+    s = min(1.0, max_side / max(h, w))
+    size = (max(1, round(w * s)), max(1, round(h * s)))
+    small = [
+        cv2.resize(_to_u8(f), size, interpolation=cv2.INTER_AREA) if s < 1 else _to_u8(f)
+        for f in frames
+    ]
+    k = prompt.frame
+    masks: list[np.ndarray | None] = [None] * len(frames)
+    seeds = None
+    if prompt.box is not None and len(frames) > 1:
+        x0, y0, x1, y1 = prompt.box
+        rect = (int(x0 * s), int(y0 * s), int(np.ceil(x1 * s)), int(np.ceil(y1 * s)))
+        seeds = motion_seeds(small[k], small[k + 1 if k + 1 < len(frames) else k - 1], rect)
+    masks[k] = key_mask(small[k], prompt, s, seeds=seeds)
+    ious = [1.0] * len(frames)
+    held: list[int] = []
+    done = 1
+    for order in (range(k + 1, len(frames)), range(k - 1, -1, -1)):
+        for t in order:
+            src = t - 1 if t > k else t + 1
+            prev = masks[src]
+            assert prev is not None
+            flow_ts = dense_flow(small[t], small[src], "dis_medium")
+            flow_st = dense_flow(small[src], small[t], "dis_medium")
+            warped = _warp(prev.astype(np.float32), flow_ts)
+            consistent = _fb_ok(flow_ts, flow_st, tol=1.0)
+            hard = warped > 0.5
+            area = max(int(prev.sum()), 1)
+            band = max(2, int(round(0.04 * np.sqrt(area))))
+            refined = refine_frame(small[t], warped, consistent, band)
+            ok = refined is not None
+            iou = _iou(refined, hard) if refined is not None else 0.0
+            if ok and refined is not None:
+                change = abs(int(refined.sum()) - area) / area
+                ok = iou >= min_iou and change <= max_area_change
+            ious[t] = iou
+            if ok and refined is not None:
+                masks[t] = refined
+            else:
+                held.append(t)
+                masks[t] = _clean(hard) if hard.any() else prev
+            done += 1
+            if progress is not None:
+                progress(done, len(frames))
+    out = []
+    for m in masks:
+        assert m is not None
+        a = m.astype(np.float32)
+        if s < 1:
+            a = cv2.resize(a, (w, h), interpolation=cv2.INTER_LINEAR)
+            a = (a > 0.5).astype(np.float32)
+        out.append(a)
+    if held:
+        log.info("prompt propagation kept the warped mask on frames %s", sorted(held))
+    return PromptResult(out, sorted(held), ious)

@@ -59,12 +59,18 @@ class PreprocessConfig(_Section):
         (), description="prompt points on the background, 'x,y;x,y' (source pixels)"
     )
     prompt_frame: int = Field(0, ge=0, description="sampled frame the prompt is drawn on")
+    prompt_motion: bool = Field(
+        False,
+        description="also seed the prompt frame's mask with pixels that move against the "
+        "background (helps objects coloured like it; off: a shaking real camera fools it)",
+    )
     still_px: float = Field(
-        0.5,
+        0.3,
         gt=0,
         le=50,
         description="camera counts as still when the median flow between sampled frames is "
-        "below this (px at a 256-px short side); only then is the temporal model used",
+        "below this (px at a 256-px short side; still clips measure <= 0.06, panning ones "
+        ">= 0.56); only then does auto use the temporal model",
     )
     bg_threshold: float = Field(
         0.1, gt=0, le=1.5, description="min RGB distance (0-1 units) from the border colour"

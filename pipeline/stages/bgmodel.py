@@ -9,8 +9,10 @@ of the sampled frames is that background, whatever its texture (the uniform-bord
   flow (OpenCV MEDIUM preset) between consecutive frames, measured on grey frames resized
   so the short side is 256 px, and the median of that over the pairs. An object covering
   less than half of the frame leaves the median pixel on the background, so the number is
-  the background's motion. ``STILL_THRESHOLD_PX`` separates still from moving cameras; the
-  measurements it comes from are in its comment.
+  the background's motion. Pixels that are flat (no texture) and unchanged in both frames
+  count as 0: there DIS returns noise (0.2-1 px on a plain wall under sensor noise of
+  2-8/255), and no motion is needed to explain them. ``STILL_THRESHOLD_PX`` separates still
+  from moving cameras; the measurements it comes from are in its comment.
 - ``temporal_background``: per-pixel median over the frames and a robust per-pixel noise
   (1.4826 x the median absolute deviation, root mean square over the channels, floored);
   frames can be excluded per pixel (where the object was found).
@@ -35,13 +37,16 @@ from scipy import ndimage
 from pipeline.stages import masks as masks_mod
 
 FLOW_SHORT_SIDE = 256
-# Median background flow (px at short side 256, median over consecutive pairs of 16 frames
-# sampled evenly over the clip, ``bench/masks.py --motion``): static composites of our
-# scenes over a real frame with sensor noise 0.00-0.02; the packaged clips
-# carphone_pristine 0.05 (camera fixed in the car; the view through the windows moves),
-# bikes 9.6 and bigbuckbunny 2.6 (panning cameras), and as composites under our scenes
-# about the same. 0.5 px sits an order of magnitude above the still ones and five times
-# below the slowest pan.
+# Measured (``bench/masks.py --motion``; 16 frames; px at short side 256): static
+# composites of bend/limb/twist/turn/swing over a frame of each packaged clip with sensor
+# noise 2/255: 0.000-0.019 (0.059 at noise 8/255); the same over the moving clips:
+# carphone_pristine 0.56-1.19 (the camera is fixed in the car, but the person and the view
+# through the windows move: 40-66 % of the pixels per pair, 50-67 % with our object), bikes
+# 14.4-16.1, bigbuckbunny 1.01-1.04 (panning cameras). The raw clips, 16 frames sampled over
+# their length: carphone_pristine 0.00 (about half of its pixels move, so it sits on the
+# edge), bikes 24.9, bigbuckbunny 1.00; their first 16 consecutive frames: 0.00, 0.00 (the
+# shot opens still on a wall), 0.07. 0.3 px is 5x above the noisiest still clip and 1.9x
+# below the least moving one.
 STILL_THRESHOLD_PX = 0.3
 CHANGE_LEVELS = 3.0  # grey levels (after a 1 px gaussian blur) that count as a change
 TEXTURE_EIG = 1e-4  # min eigenvalue (cv2.cornerMinEigenVal, block 5) that counts as texture
@@ -55,13 +60,16 @@ class CameraMotion:
     """``median_px``: median over consecutive frame pairs of the median per-pixel flow
     magnitude, in px of the frame resized to short side 256; ``still``: ``median_px`` below
     ``threshold_px``; ``per_pair_px``: the per-pair medians; ``span_px``: the same median
-    between the first and the last frame (the drift over the clip; informative only)."""
+    between the first and the last frame (the drift over the clip; informative only);
+    ``moving_frac``: median over the pairs of the fraction of pixels whose flow is at least
+    ``threshold_px`` (the object, and whatever else moves)."""
 
     median_px: float
     still: bool
     threshold_px: float
     per_pair_px: tuple[float, ...] = ()
     span_px: float = 0.0
+    moving_frac: float = 0.0
 
 
 def _check_frames(frames: Sequence[np.ndarray], min_frames: int, what: str) -> list[np.ndarray]:
@@ -130,15 +138,18 @@ def camera_motion(
         raise ValueError(f"threshold_px must be positive, got {threshold_px!r}")
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     grey = [_small_gray(f, FLOW_SHORT_SIDE) for f in frames]
-    per_pair = [float(np.median(_observable_flow(dis, a, b))) for a, b in zip(grey, grey[1:])]
+    mags = [_observable_flow(dis, a, b) for a, b in zip(grey, grey[1:])]
+    per_pair = [float(np.median(m)) for m in mags]
+    frac = float(np.median([(m >= threshold_px).mean() for m in mags]))
     med = float(np.median(per_pair))
     span = float(np.median(_observable_flow(dis, grey[0], grey[-1])))
     return CameraMotion(
-        round(med, 4),
-        med < threshold_px,
-        float(threshold_px),
-        tuple(round(p, 4) for p in per_pair),
-        round(span, 4),
+        median_px=round(med, 4),
+        still=med < threshold_px,
+        threshold_px=float(threshold_px),
+        per_pair_px=tuple(round(p, 4) for p in per_pair),
+        span_px=round(span, 4),
+        moving_frac=round(frac, 4),
     )
 
 
@@ -223,9 +234,9 @@ def pixel_background_alpha(
     return np.where(zone, a, hard).astype(np.float32)
 
 
-def _frame_masks(frames, bg, noise, low, high, radius) -> list[np.ndarray]:
+def _frame_masks(frames, bg, noise, low, high, floor, radius) -> list[np.ndarray]:
     return [
-        masks_mod.clean_mask(hysteresis(difference_score(f, bg, noise), low, high), radius)
+        masks_mod.clean_mask(hysteresis(difference_score(f, bg, noise, floor), low, high), radius)
         for f in frames
     ]
 
@@ -237,7 +248,8 @@ def background_model_masks(
     noise: np.ndarray | None = None,
     low: float = LOW,
     high: float = HIGH,
-    grabcut: bool = True,
+    floor: float = DIST_FLOOR,
+    grabcut: bool = False,
     soft: bool = True,
     passes: int = 2,
 ) -> list[np.ndarray]:
@@ -261,7 +273,7 @@ def background_model_masks(
         bg, noise = temporal_background(frames)
         radius = max(1, int(round(0.006 * min(h, w))))
         if passes == 2:
-            first = _frame_masks(frames, bg, noise, low, high, radius)
+            first = _frame_masks(frames, bg, noise, low, high, floor, radius)
             grown = [ndimage.binary_dilation(m, masks_mod._disk(2)) for m in first]
             bg, noise = temporal_background(frames, exclude=grown)
     else:
@@ -275,7 +287,7 @@ def background_model_masks(
             raise ValueError(f"noise must be [{h}, {w}] like the frames, got {noise.shape}")
     radius = max(1, int(round(0.006 * min(h, w))))
     out = []
-    for f, m in zip(frames, _frame_masks(frames, bg, noise, low, high, radius)):
+    for f, m in zip(frames, _frame_masks(frames, bg, noise, low, high, floor, radius)):
         if grabcut and m.any():
             rgb = f[..., :3]
             if rgb.dtype != np.uint8:

@@ -30,15 +30,21 @@ def mask_preview(
     tile_height: int = 180,
     box: tuple[int, int, int, int] | None = None,
     box_frame: int = 0,
+    fg_points: Sequence[tuple[int, int]] = (),
+    bg_points: Sequence[tuple[int, int]] = (),
 ) -> np.ndarray:
     """float32 [H, W, 3] grid: up to ``max_tiles`` evenly spaced frames, the background dimmed,
-    the mask outline in green, the prompt box (if any) in orange on its frame."""
+    the mask outline in green, the prompt (if any) on its frame: the box in orange,
+    foreground points as white dots, background points as red dots."""
     import cv2
 
     if len(frames) != len(alphas) or not frames:
         raise ValueError(f"need one alpha per frame, got {len(frames)} frames, {len(alphas)}")
     n = len(frames)
     pick = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(max_tiles, n))})
+    prompted = box is not None or fg_points or bg_points
+    if prompted and 0 <= box_frame < n and box_frame not in pick:
+        pick = sorted({*pick[1:], box_frame})
     tiles = []
     for i in pick:
         f = frames[i][..., :3]
@@ -56,6 +62,11 @@ def mask_preview(
         if box is not None and i == box_frame:
             x0, y0, x1, y1 = (int(round(v * scale)) for v in box)
             cv2.rectangle(out8, (x0, y0), (x1 - 1, y1 - 1), (255, 140, 0), 1)
+        if i == box_frame:
+            for pts, colour in ((fg_points, (255, 255, 255)), (bg_points, (255, 40, 40))):
+                for x, y in pts:
+                    c = (int(round(x * scale)), int(round(y * scale)))
+                    cv2.circle(out8, c, 3, colour, -1, cv2.LINE_AA)
         cv2.putText(
             out8, f"{i}", (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA
         )

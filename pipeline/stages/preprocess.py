@@ -220,7 +220,9 @@ def compute_masks(decoded: DecodedFrames, cfg: PreprocessConfig, progress=None) 
                     "preprocess.mask is 'prompt' but no prompt was given: "
                     "--set preprocess.box=x0,y0,x1,y1"
                 )
-            res = prompt_mod.propagate_prompt(frames, prompt, progress=progress)
+            res = prompt_mod.propagate_prompt(
+                frames, prompt, motion=cfg.prompt_motion, progress=progress
+            )
             details.update(prompt_held=res.held, prompt_frame=prompt.frame)
             return MaskChoice(res.alphas, "prompt", reason, None, details)
         case "matting":
@@ -327,11 +329,14 @@ def preprocess_frames(
         object_radius=cfg.object_radius,
         warnings=warnings,
     )
+    prompted = method == "prompt"
     preview = mask_preview(
         decoded.frames,
         alphas,
-        box=cfg.box if method == "prompt" else None,
+        box=cfg.box if prompted else None,
         box_frame=cfg.prompt_frame,
+        fg_points=cfg.fg_points if prompted else (),
+        bg_points=cfg.bg_points if prompted else (),
     )
     return PreprocessResult(frames, record, preview)
 

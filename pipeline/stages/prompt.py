@@ -136,7 +136,8 @@ def motion_seeds(
     The background motion is a homography fitted (RANSAC) to the flow outside the box, so a
     still or a panning camera both work; a pixel is a seed where its flow is
     forward-backward consistent and differs from the background's by more than
-    ``max(min_px, 4 x the background's own median residual)``. Parts of a deforming object
+    ``max(min_px, 4 x the background's own median residual)``, and where it moves at all
+    (more than 4 x the median motion outside the box). Parts of a deforming object
     that do not move give no seeds; they are left to GrabCut.
     """
     import cv2
@@ -163,7 +164,12 @@ def motion_seeds(
     pred = cv2.perspectiveTransform(pts.reshape(-1, 1, 2), hom).reshape(h, w, 2) - pts
     resid = np.linalg.norm(f_kn - pred, axis=-1)
     thr = max(min_px, 4.0 * float(np.median(resid[out_sel])))
-    seeds = inside & ok & (resid > thr)
+    # Moving against the fitted background motion *and* against a still background: where
+    # RANSAC locks on to a moving part of the scene (a car window) the still interior
+    # would otherwise count as moving.
+    still_thr = max(min_px, 4.0 * float(np.median(np.linalg.norm(f_kn[out_sel], axis=-1))))
+    moving = np.linalg.norm(f_kn, axis=-1) > still_thr
+    seeds = inside & ok & (resid > thr) & moving
     # DIS spreads motion a few px onto the still background next to the object: erode
     seeds = ndimage.binary_erosion(ndimage.binary_opening(seeds, _disk(1)), _disk(3))
     return seeds
@@ -287,8 +293,10 @@ def refine_frame(
     consistent: np.ndarray,
     band: int,
     iters: int = 3,
+    fg_model: np.ndarray | None = None,
 ) -> np.ndarray | None:
-    """GrabCut on one frame from the trimap of a warped mask (working scale)."""
+    """GrabCut on one frame from the trimap of a warped mask (working scale); with
+    ``fg_model`` the object's colour model is held at the prompt frame's."""
     import cv2
 
     hard = warped > 0.5
@@ -302,10 +310,55 @@ def refine_frame(
     # background (the object moved off them): GrabCut decides them with a background prior.
     gc[hard & consistent] = cv2.GC_PR_FGD
     gc[sure_fg] = cv2.GC_FGD
-    m = _grabcut(rgb_u8, gc, None, iters)
+    if fg_model is None:
+        m = _grabcut(rgb_u8, gc, None, iters)
+    else:
+        m = _grabcut_anchored(rgb_u8, gc, fg_model, iters)
     if m is None or not m.any():
         return None
     return _clean(m)
+
+
+def colour_model(rgb_u8: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
+    """GrabCut's foreground colour model (GMM parameters [1, 65]) of ``mask`` on a frame."""
+    import cv2
+
+    gc = np.where(mask, cv2.GC_FGD, cv2.GC_BGD).astype(np.uint8)
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    try:
+        cv2.grabCut(  # type: ignore[call-overload]
+            np.ascontiguousarray(rgb_u8[..., ::-1]), gc, None, bgd, fgd, 0, cv2.GC_INIT_WITH_MASK
+        )
+    except cv2.error:
+        return None
+    return fgd
+
+
+def _grabcut_anchored(
+    rgb_u8: np.ndarray, gc: np.ndarray, fg_model: np.ndarray, iters: int
+) -> np.ndarray | None:
+    """GrabCut whose background model is learned on this frame while the foreground model
+    stays the prompt frame's: pixels the mask took in earlier frames cannot teach the
+    object model background colours (the drift loop of plain per-frame GrabCut)."""
+    import cv2
+
+    bgr = np.ascontiguousarray(rgb_u8[..., ::-1])
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    try:
+        cv2.grabCut(bgr, gc, None, bgd, fgd, 0, cv2.GC_INIT_WITH_MASK)  # type: ignore[call-overload]
+        for _ in range(max(iters, 1)):
+            fgd = fg_model.copy()
+            cv2.grabCut(bgr, gc, None, bgd, fgd, 1, cv2.GC_EVAL_FREEZE_MODEL)  # type: ignore[call-overload]
+            bg_only = np.where(
+                (gc == cv2.GC_BGD) | (gc == cv2.GC_PR_BGD), gc, cv2.GC_PR_FGD
+            ).astype(np.uint8)
+            tmp_f = np.zeros((1, 65), np.float64)
+            bgd = np.zeros((1, 65), np.float64)
+            cv2.grabCut(bgr, bg_only, None, bgd, tmp_f, 0, cv2.GC_INIT_WITH_MASK)  # type: ignore[call-overload]
+    except cv2.error as exc:
+        log.debug("anchored GrabCut failed: %s", exc)
+        return None
+    return (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -323,6 +376,7 @@ def prompt_masks(
     max_side: int = 480,
     min_iou: float = 0.75,
     max_area_change: float = 0.35,
+    motion: bool = False,
     progress=None,
 ) -> list[np.ndarray]:
     """Per-frame float32 alphas [H, W] for ``frames`` from a prompt on ``frames[frame]``."""
@@ -332,6 +386,7 @@ def prompt_masks(
         max_side=max_side,
         min_iou=min_iou,
         max_area_change=max_area_change,
+        motion=motion,
         progress=progress,
     ).alphas
 
@@ -343,6 +398,8 @@ def propagate_prompt(
     max_side: int = 480,
     min_iou: float = 0.75,
     max_area_change: float = 0.35,
+    motion: bool = False,
+    anchor: bool = True,
     progress=None,
 ) -> PromptResult:
     """Key-frame GrabCut + flow propagation with per-frame refinement; see the module doc."""
@@ -363,11 +420,12 @@ def propagate_prompt(
     k = prompt.frame
     masks: list[np.ndarray | None] = [None] * len(frames)
     seeds = None
-    if prompt.box is not None and len(frames) > 1:
+    if motion and prompt.box is not None and len(frames) > 1:
         x0, y0, x1, y1 = prompt.box
         rect = (int(x0 * s), int(y0 * s), int(np.ceil(x1 * s)), int(np.ceil(y1 * s)))
         seeds = motion_seeds(small[k], small[k + 1 if k + 1 < len(frames) else k - 1], rect)
     masks[k] = key_mask(small[k], prompt, s, seeds=seeds)
+    fg_model = colour_model(small[k], masks[k]) if anchor else None
     ious = [1.0] * len(frames)
     held: list[int] = []
     done = 1
@@ -383,7 +441,7 @@ def propagate_prompt(
             hard = warped > 0.5
             area = max(int(prev.sum()), 1)
             band = max(2, int(round(0.04 * np.sqrt(area))))
-            refined = refine_frame(small[t], warped, consistent, band)
+            refined = refine_frame(small[t], warped, consistent, band, fg_model=fg_model)
             ok = refined is not None
             iou = _iou(refined, hard) if refined is not None else 0.0
             if ok and refined is not None:

@@ -13,6 +13,13 @@ Import direction: this package sits in the layer above ``geometry``; it imports
 ``render``, ``deform`` or anything higher. Root exception: ``SyntheticError``.
 """
 
+from pipeline.synthetic.composite import (
+    BACKGROUND_CLIPS,
+    CompositeClip,
+    composite_clip,
+    packaged_clip_path,
+    read_clip,
+)
 from pipeline.synthetic.dataset import TEST_VIEWS, DatasetResult, view_cameras, write_dataset
 from pipeline.synthetic.errors import SyntheticError
 from pipeline.synthetic.raster import (
@@ -38,9 +45,11 @@ from pipeline.synthetic.scenes import (
 from pipeline.synthetic.tracks import SurfaceTracks, seed_grid, surface_tracks
 
 __all__ = [
+    "BACKGROUND_CLIPS",
     "SCENES",
     "TEST_VIEWS",
     "BendScene",
+    "CompositeClip",
     "DatasetResult",
     "Fragments",
     "HTwistScene",
@@ -52,10 +61,13 @@ __all__ = [
     "TouchingScene",
     "TurnScene",
     "TwistScene",
+    "composite_clip",
     "composite_on_white",
     "get_scene",
+    "packaged_clip_path",
     "rasterize",
     "rasterize_reference",
+    "read_clip",
     "render_mesh",
     "seed_grid",
     "shade",

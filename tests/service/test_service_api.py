@@ -324,3 +324,32 @@ def test_error_bodies_for_framework_errors(stack: Stack) -> None:
         assert_error(c.get("/v1/jobs", params={"state": "sleeping"}), 422, "validation_error")
         assert_error(c.get("/no/such/route"), 404, "not_found")
         assert_error(c.delete("/healthz"), 405, "method_not_allowed")
+
+
+def test_prompt_options_are_checked_against_the_video_frame(
+    stack: Stack, videos: dict[str, Path]
+) -> None:
+    """The good clip is 64x48: a box or point outside it is a 422 before any job exists."""
+    with stack.client() as c:
+        body = assert_error(
+            post(c, videos["good"], {"box": [10, 5, 70, 40]}), 422, "prompt_outside_frame"
+        )
+        assert body["detail"]["width"] == 64 and body["detail"]["height"] == 48
+        assert body["detail"]["errors"][0]["loc"] == ["box"]
+        body = assert_error(
+            post(c, videos["good"], {"box": [10, 5, 40, 40], "bg_points": [[1, 1], [64, 3]]}),
+            422,
+            "prompt_outside_frame",
+        )
+        assert body["detail"]["errors"][0]["loc"] == ["bg_points", 1]
+        for bad in ({"box": [30, 5, 10, 40]}, {"box": [1, 2, 3]}, {"box": [-1, 0, 5, 5]}):
+            assert_error(post(c, videos["good"], bad), 422, "invalid_options")
+        unknown = assert_error(
+            post(c, videos["good"], {"matting_model": "rvm"}), 422, "invalid_options"
+        )
+        assert unknown["detail"]["errors"][0]["loc"] == ["matting_model"]
+        ok = post(c, videos["good"], {"box": [8, 4, 56, 44], "fg_points": [[32, 24]]})
+        assert ok.status_code == 201, ok.text
+        opts = ok.json()["options"]
+        assert opts["box"] == [8, 4, 56, 44] and opts["fg_points"] == [[32, 24]]
+        assert [j["id"] for j in c.get("/v1/jobs").json()["items"]] == [ok.json()["id"]]

@@ -325,3 +325,21 @@ def test_a_stage_the_pipeline_lacks_fails_the_job(
     final = record(store, rec.id)
     assert final.state == JobState.failed and final.error is not None
     assert final.error.code == "stage_unavailable" and "dynamic" in final.error.message
+
+
+def test_build_config_maps_the_prompt_and_resolves_matting_models_by_name(tmp_path: Path) -> None:
+    from api_schema import JobOptions
+    from pipeline.stages.errors import MattingUnavailable
+
+    opts = JobOptions(
+        box=(8, 4, 56, 44), fg_points=[(32, 24)], bg_points=[(1, 1)], prompt_frame=2, mask="prompt"
+    )
+    pre = build_config(opts).preprocess
+    assert pre.box == (8, 4, 56, 44) and pre.fg_points == ((32, 24),)
+    assert pre.bg_points == ((1, 1),) and pre.prompt_frame == 2 and pre.mask == "prompt"
+    model = tmp_path / "rvm.onnx"
+    model.write_bytes(b"x")
+    cfg = build_config(JobOptions(matting_model="rvm"), f"other=/x.onnx,rvm={model}")
+    assert cfg.preprocess.matting_model_path == str(model)
+    with pytest.raises(MattingUnavailable, match="unknown matting model 'nope'"):
+        build_config(JobOptions(matting_model="nope"), f"rvm={model}")

@@ -37,16 +37,16 @@ from scipy import ndimage
 from pipeline.stages import masks as masks_mod
 
 FLOW_SHORT_SIDE = 256
-# Measured (``bench/masks.py --motion``; 16 frames; px at short side 256): static
-# composites of bend/limb/twist/turn/swing over a frame of each packaged clip with sensor
-# noise 2/255: 0.000-0.019 (0.059 at noise 8/255); the same over the moving clips:
-# carphone_pristine 0.56-1.19 (the camera is fixed in the car, but the person and the view
-# through the windows move: 40-66 % of the pixels per pair, 50-67 % with our object), bikes
-# 14.4-16.1, bigbuckbunny 1.01-1.04 (panning cameras). The raw clips, 16 frames sampled over
-# their length: carphone_pristine 0.00 (about half of its pixels move, so it sits on the
-# edge), bikes 24.9, bigbuckbunny 1.00; their first 16 consecutive frames: 0.00, 0.00 (the
-# shot opens still on a wall), 0.07. 0.3 px is 5x above the noisiest still clip and 1.9x
-# below the least moving one.
+# Measured (``bench/masks.py --motion``; 16 frames; px at short side 256): composites of
+# bend/limb/twist/turn/swing (about a tenth of the frame, moving 7-10 px per frame) over a
+# still frame of each packaged clip with sensor noise 2/255: 0.000-0.017 (0.059 at noise
+# 8/255); the same over the moving clips: carphone_pristine 0.59-0.74 (the camera is fixed
+# in the car, but the person and the view through the windows move: 40-66 % of the pixels
+# per pair), bigbuckbunny 1.01-1.03 and bikes 14.5-15.3 (panning cameras). The raw clips,
+# 16 frames sampled over their length: carphone_pristine 0.000 (about half of its pixels
+# move, so it sits on the edge), bigbuckbunny 1.00, bikes 24.9; their first 16 consecutive
+# frames: 0.000, 0.07, 0.000 (bikes opens on a still shot of a wall). 0.3 px is 5x above
+# the noisiest still clip and 2x below the least moving one.
 STILL_THRESHOLD_PX = 0.3
 CHANGE_LEVELS = 3.0  # grey levels (after a 1 px gaussian blur) that count as a change
 TEXTURE_EIG = 1e-4  # min eigenvalue (cv2.cornerMinEigenVal, block 5) that counts as texture
@@ -221,17 +221,22 @@ def pixel_background_alpha(
     per-pixel background)."""
     hard = np.asarray(mask, bool)
     rgb = _float_rgb(img)
-    disk2 = masks_mod._disk(2)
+    disk2 = _disk(2)
     core = ndimage.binary_erosion(hard, disk2, border_value=1)
     if not core.any():
         return hard.astype(np.float32)
-    zone = ndimage.binary_dilation(hard, masks_mod._disk(band)) & ~core
+    zone = ndimage.binary_dilation(hard, _disk(band)) & ~core
     _, (iy, ix) = ndimage.distance_transform_edt(~core, return_indices=True)
     d = rgb[iy, ix] - bg
     n2 = np.einsum("ijk,ijk->ij", d, d)
     a = np.einsum("ijk,ijk->ij", rgb - bg, d) / np.maximum(n2, 1e-6)
     a = np.where(n2 < 0.01, hard, np.clip(a, 0.0, 1.0))
     return np.where(zone, a, hard).astype(np.float32)
+
+
+def _disk(r: int) -> np.ndarray:
+    y, x = np.mgrid[-r : r + 1, -r : r + 1]
+    return x * x + y * y <= r * r + r
 
 
 def _frame_masks(frames, bg, noise, low, high, floor, radius) -> list[np.ndarray]:
@@ -258,11 +263,18 @@ def background_model_masks(
     ``bg`` / ``noise`` default to ``temporal_background(frames)`` (``passes`` = 2: a second
     median without the frames where the first pass found the object at each pixel, the
     first-pass masks dilated by 2 px); ``low`` / ``high``: hysteresis thresholds on the
-    normalised distance; ``grabcut``: refine each mask with GrabCut; ``soft``: soft alpha
-    along the boundary (``pixel_background_alpha``), else the hard mask as 0 / 1.
+    normalised distance; ``floor``: the least distance scale; ``grabcut``: refine each
+    mask with GrabCut; ``soft``: soft alpha along the boundary (``pixel_background_alpha``),
+    else the hard mask as 0 / 1.
+
+    Measured on static composites (``bench/masks.py``, 5 scenes x 3 real backgrounds, mean
+    IoU of alpha > 0.5): 0.991 (0.983 the worst clip) as set; one pass 0.988 (0.969: swing,
+    whose legs cover some pixels in 10 of 16 frames); GrabCut 0.990 at 2.5x the time, so it
+    is off by default; hard masks instead of soft edges lose up to 0.02 (bikes' plain wall).
     """
     frames = _check_frames(frames, 1 if bg is not None else 3, "background_model_masks")
     h, w = frames[0].shape[:2]
+    radius = max(1, int(round(0.006 * min(h, w))))  # as masks.background_mask
     if not 0 < low <= high:
         raise ValueError(f"need 0 < low <= high, got low={low!r}, high={high!r}")
     if passes not in (1, 2):
@@ -271,10 +283,9 @@ def background_model_masks(
         if noise is not None:
             raise ValueError("noise is given without bg; give both or neither")
         bg, noise = temporal_background(frames)
-        radius = max(1, int(round(0.006 * min(h, w))))
         if passes == 2:
             first = _frame_masks(frames, bg, noise, low, high, floor, radius)
-            grown = [ndimage.binary_dilation(m, masks_mod._disk(2)) for m in first]
+            grown = [ndimage.binary_dilation(m, _disk(2)) for m in first]
             bg, noise = temporal_background(frames, exclude=grown)
     else:
         bg = np.asarray(bg, np.float32)
@@ -285,7 +296,6 @@ def background_model_masks(
         noise = np.asarray(noise, np.float32)
         if noise.shape != (h, w):
             raise ValueError(f"noise must be [{h}, {w}] like the frames, got {noise.shape}")
-    radius = max(1, int(round(0.006 * min(h, w))))
     out = []
     for f, m in zip(frames, _frame_masks(frames, bg, noise, low, high, floor, radius)):
         if grabcut and m.any():

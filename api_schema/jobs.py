@@ -107,6 +107,21 @@ class JobOptions(BaseModel):
     )
     name: str | None = Field(default=None, max_length=200, description="free-form label")
 
+    @field_validator("box", mode="before")
+    @classmethod
+    def _box_from_text(cls, v: object) -> object:
+        # "x0,y0,x1,y1" as well as a JSON array (what `dm4d submit --set box=...` sends)
+        if isinstance(v, str):
+            return [p.strip() for p in v.split(",")]
+        return v
+
+    @field_validator("fg_points", "bg_points", mode="before")
+    @classmethod
+    def _points_from_text(cls, v: object) -> object:
+        if isinstance(v, str):  # "x,y;x,y"
+            return [[c.strip() for c in p.split(",")] for p in v.split(";") if p.strip()]
+        return v
+
     @field_validator("box")
     @classmethod
     def _box_not_empty(

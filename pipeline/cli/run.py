@@ -22,7 +22,10 @@ are unchanged and resumes an unfinished stage from its last checkpoint (e.g. aft
 or Ctrl-C).
 
 INPUT is a video (mp4, mov, webm, avi, mkv, gif), a folder of PNG/JPG frames or a zip of
-them. Masks come from the alpha channel when there is one, else from a uniform background.
+them. Masks (preprocess.mask=auto) come from the alpha channel when there is one, else from
+a box prompt when given, else a local matting model when set, else a uniform backdrop, else
+(camera still) a temporal background model; a moving camera without a prompt fails with
+needs_prompt. Check DIR/preprocess/mask_preview.png early.
 """
 
 _EPILOG = """\
@@ -31,7 +34,8 @@ job folder (DIR):
   config.json              the full configuration of the latest run
   <stage>/manifest.json    done marker: config hash, input hashes, code version, seconds
   <stage>/checkpoint.pt    only while a stage is unfinished
-  preprocess/              frames.npz, record.json (crop/scale/fps/frame indices), frames/
+  preprocess/              frames.npz, record.json (crop/scale/fps/frame indices, mask
+                           method and why), frames/, mask_preview.png
   coarse/                  mesh.npz, mesh.ply, metrics.json
   refine/                  mesh.npz, mesh.ply, surface_gaussians.npz, reference.png,
                            metrics.json (ref_psnr, ref_mask_iou)
@@ -47,6 +51,9 @@ settings (--set section.key=value, values parsed as JSON when they parse), e.g.:
   --set preprocess.n_frames=8 --set preprocess.resolution=128
   --set coarse.target_faces=2000 --set refine.steps=100 --set checkpoint_every=20
   --set dynamic.tracks=false (no track loss) --set tracks.stride=6
+  --set preprocess.box=x0,y0,x1,y1 (prompt box, source pixels, on sampled frame
+        preprocess.prompt_frame) --set "preprocess.fg_points=x,y;x,y"
+        --set "preprocess.bg_points=x,y" --set preprocess.mask=temporal
   see all of them with --print-config.
 
 exit codes: 0 done, 2 bad input or settings (one line on stderr: "error [code]: ..."),

@@ -1,9 +1,12 @@
 """Mask accuracy on composites of our synthetic scenes over packaged real video, by method.
 
-Each clip is ``pipeline.synthetic.composite_clip(scene, background, moving_background=...)``
-(16 frames, 320x240, the object translating across the frame over a real background; the
-ground truth masks are exact). Every method masks all frames; the score is the IoU of
-``alpha > 0.5`` against the ground-truth mask, per frame.
+Each clip is ``pipeline.synthetic.composite_clip(scene, background, moving_background=...,
+travel=0.45, coverage=0.10)`` (16 frames, 320x240, the object about a tenth of the frame,
+translating across 0.45 of its width over a real background; the ground truth masks are
+exact). ``--travel`` / ``--coverage`` change the path and size; the composite's defaults
+(0.35, 0.12) leave pixels of twist, turn and swing covered in more than half of the frames,
+where no temporal median can see the background. Every method masks all frames; the score
+is the IoU of ``alpha > 0.5`` against the ground-truth mask, per frame.
 
 Methods:
 
@@ -14,7 +17,8 @@ Methods:
   background of the clip, two passes, hysteresis, soft edges; no GrabCut);
 - ``bgmodel_gc``: the same with GrabCut refinement; ``bgmodel_1pass``: one median pass only;
 - ``prompt``: ``pipeline.stages.prompt.prompt_masks(frames, box0, frame=0)`` (a box prompt on
-  frame 0), skipped with a note when that module cannot be imported.
+  frame 0), skipped with a note when that module cannot be imported; ``prompt_motion``: the
+  same with motion seeds on the prompt frame (``preprocess.prompt_motion``).
 
 Columns (JSON rows have all of them, one per scene x background x camera x method):
 ``iou_mean`` / ``iou_min`` over the frames, ``seconds`` (the method's time for the clip),
@@ -25,7 +29,8 @@ side 256) and ``cover`` (the largest fraction of frames any pixel is foreground)
 Target: ``bgmodel`` mean IoU >= 0.90 on every static-background clip (exit code 1 if not).
 
     .venv/bin/python bench/masks.py [--quick] [--scenes bend,turn] [--backgrounds bikes]
-        [--cameras static,moving] [--methods uniform,bgmodel,prompt] [--motion] [--json PATH]
+        [--cameras static,moving] [--methods uniform,bgmodel,prompt] [--travel 0.45]
+        [--coverage 0.10] [--motion] [--json PATH]
 """
 
 from __future__ import annotations
@@ -41,8 +46,8 @@ import numpy as np
 SCENES = ("bend", "limb", "twist", "turn", "swing")
 BACKGROUNDS = ("carphone_pristine", "bikes", "bigbuckbunny")
 CAMERAS = ("static", "moving")
-METHODS = ("uniform", "bgmodel", "bgmodel_gc", "bgmodel_1pass", "prompt")
-DEFAULT_METHODS = ("uniform", "bgmodel", "prompt")
+METHODS = ("uniform", "bgmodel", "bgmodel_gc", "bgmodel_1pass", "prompt", "prompt_motion")
+DEFAULT_METHODS = ("uniform", "bgmodel", "prompt", "prompt_motion")
 QUICK = {"scenes": "bend,twist", "backgrounds": "carphone_pristine,bikes"}
 TARGET = 0.90
 
@@ -92,6 +97,8 @@ def run_method(method: str, clip, prompt) -> list[np.ndarray]:
             return background_model_masks(clip.frames, passes=1)
         case "prompt":
             return list(prompt(list(clip.frames), tuple(clip.box0), frame=0))
+        case "prompt_motion":
+            return list(prompt(list(clip.frames), tuple(clip.box0), frame=0, motion=True))
     raise ValueError(method)
 
 
@@ -160,6 +167,8 @@ def main() -> int:
     ap.add_argument("--methods", default=",".join(DEFAULT_METHODS), help=f"of {', '.join(METHODS)}")
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--travel", type=float, default=0.45, help="of the frame width")
+    ap.add_argument("--coverage", type=float, default=0.10, help="object area / frame area")
     ap.add_argument("--quick", action="store_true", help=f"subset: {QUICK}")
     ap.add_argument("--motion", action="store_true", help="also camera_motion of the raw clips")
     ap.add_argument("--json", type=Path, help="write the rows as JSON here")
@@ -175,11 +184,13 @@ def main() -> int:
         ap.error(f"cameras must be of {CAMERAS}, got {cameras}")
 
     prompt = None
-    if "prompt" in methods:
+    if "prompt" in methods or "prompt_motion" in methods:
         prompt = load_prompt()
         if isinstance(prompt, str):
-            print(f"note: skipping method 'prompt' (pipeline.stages.prompt unavailable: {prompt})")
-            methods.remove("prompt")
+            print(
+                f"note: skipping the prompt methods (pipeline.stages.prompt unavailable: {prompt})"
+            )
+            methods = [m for m in methods if not m.startswith("prompt")]
 
     motion = print_motion() if args.motion else None
     print(HEADER, flush=True)
@@ -193,6 +204,8 @@ def main() -> int:
                     n_frames=args.frames,
                     moving_background=cam == "moving",
                     seed=args.seed,
+                    travel=args.travel,
+                    coverage=args.coverage,
                 )
                 cm = camera_motion(clip.frames)
                 base = {

@@ -198,8 +198,15 @@ def key_mask(
             min(w, int(np.ceil(x1 * scale))),
             min(h, int(np.ceil(y1 * scale))),
         )
-    else:  # points only: the points' neighbourhood is probable foreground
-        gc[:] = cv2.GC_PR_BGD
+    else:  # points only: their bounding box, padded by 10 % of the short side, is the box
+        pts = np.asarray(prompt.fg_points, np.float64) * scale
+        pad = 0.1 * min(h, w)
+        rect = (
+            max(0, int(pts[:, 0].min() - pad)),
+            max(0, int(pts[:, 1].min() - pad)),
+            min(w, int(np.ceil(pts[:, 0].max() + pad)) + 1),
+            min(h, int(np.ceil(pts[:, 1].max() + pad)) + 1),
+        )
     if seeds is not None and rect is not None:
         x0, y0, x1, y1 = rect
         inbox = np.zeros_like(seeds)

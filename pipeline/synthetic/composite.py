@@ -14,7 +14,8 @@ small vertical bob of one sine period) so a temporal median can see behind it, a
 composites it over the background (straight alpha, ``a fg + (1 - a) bg``):
 
 - static background (``moving_background=False``): frame 0 of the clip repeated;
-- moving background: the clip's frames, evenly sampled over its length.
+- moving background: the clip's frames, evenly sampled over its longest shot (a cut is
+  an edit, not camera motion; ``read_shot``).
 
 Gaussian sensor noise (``noise`` in [0, 1] units, seeded) is added to every composite
 frame, and the result is quantised to uint8. Positions are whole pixels, so the ground
@@ -104,6 +105,40 @@ def read_clip(name: str, n_frames: int, size: tuple[int, int] | None = None) -> 
     if frames is None:
         raise SyntheticError(f"clip {name!r} has fewer than {n_frames} frames")
     return [_fit(f, size) for f in frames] if size is not None else frames
+
+
+CUT_LEVEL = 25.0  # mean absolute grey difference (0-255) between frames that is a cut
+
+
+@functools.lru_cache(maxsize=8)
+def _shots(name: str) -> tuple[tuple[int, int], ...]:
+    """(start, end) frame ranges (end exclusive) between the clip's cuts."""
+    import av
+
+    path = packaged_clip_path(name)
+    cuts, prev, n = [0], None, 0
+    with av.open(str(path)) as container:
+        for i, frame in enumerate(container.decode(video=0)):
+            g = frame.to_ndarray(format="gray").astype(np.float32)
+            if prev is not None and float(np.abs(g - prev).mean()) > CUT_LEVEL:
+                cuts.append(i)
+            prev, n = g, i + 1
+    cuts.append(n)
+    return tuple((a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a)
+
+
+def read_shot(name: str, n_frames: int, size: tuple[int, int] | None = None) -> list[np.ndarray]:
+    """``n_frames`` frames evenly sampled over the clip's longest shot (no cut inside: a
+    moving camera, not an edit; ``bikes`` has cuts at 30, 76, 137, 187 and 242)."""
+    start, end = max(_shots(name), key=lambda r: r[1] - r[0])
+    if end - start < n_frames:
+        raise SyntheticError(f"the longest shot of {name!r} has fewer than {n_frames} frames")
+    want = np.linspace(start, end - 1, n_frames).round().astype(int)
+    frames = _decode_indices(str(packaged_clip_path(name)), want)
+    if size is not None:
+        size = _check_size(size)
+        frames = [_fit(f, size) for f in frames]
+    return frames
 
 
 def _decode(path: str, n_frames: int) -> list[np.ndarray] | None:
@@ -205,17 +240,19 @@ def composite_clip(
     size: tuple[int, int] = (320, 240),
     moving_background: bool = False,
     seed: int = 0,
-    travel: float = 0.45,
-    coverage: float = 0.10,
+    travel: float = 0.35,
+    coverage: float = 0.12,
     noise: float = 2.0 / 255.0,
 ) -> CompositeClip:
     """Scene ``scene`` (of ``SCENES``) over clip ``background`` (of ``BACKGROUND_CLIPS``);
     see the module docstring. ``travel``: horizontal distance moved over the clip, as a
     fraction of the frame width, in [0, 0.6]; ``coverage``: target mean object area as a
     fraction of the frame, in (0, 0.4]; ``noise``: std of the added gaussian noise in
-    [0, 1] units. The defaults (travel 0.45, coverage 0.10) keep every pixel of bend, limb,
-    twist and turn covered in at most 7 of 16 frames (swing: 10; touching: 12; htwist, a
-    wide object, 16), so a temporal median sees the background everywhere."""
+    [0, 1] units. The largest fraction of the 16 frames (320x240) in which one pixel is
+    covered (``meta["max_pixel_cover"]``; a temporal median needs it below 1/2) is, at the
+    defaults: bend 0.44, limb 0.50, twist 0.56, turn 0.63, swing 0.88, touching 0.94,
+    htwist 1.0; with ``travel=0.45, coverage=0.10`` (``bench/masks.py``): bend 0.38, limb,
+    twist and turn 0.44, swing 0.63, touching 0.75, htwist 1.0."""
     w, h = _check_size(size)
     if isinstance(n_frames, bool) or not isinstance(n_frames, int) or n_frames < 1:
         raise SyntheticError(f"n_frames must be a positive integer, got {n_frames!r}")
@@ -259,7 +296,7 @@ def composite_clip(
     top = 0.5 * (h - th)
 
     if moving_background:
-        bgs = read_clip(background, n_frames, (w, h))
+        bgs = read_shot(background, n_frames, (w, h))
     else:
         bgs = read_clip(background, 1, (w, h)) * n_frames
     rng = np.random.default_rng([int(seed), 7919])

@@ -21,7 +21,9 @@ from pipeline.synthetic import composite_clip, read_clip
 
 @functools.cache
 def _clip(scene: str, background: str, moving: bool = False):
-    return composite_clip(scene, background, moving_background=moving)
+    # the path of bench/masks.py: every pixel of bend and twist shows the background in
+    # at least 9 of the 16 frames
+    return composite_clip(scene, background, moving_background=moving, travel=0.45, coverage=0.10)
 
 
 def _iou(alpha: np.ndarray, gt: np.ndarray) -> float:

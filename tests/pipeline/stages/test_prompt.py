@@ -38,7 +38,7 @@ def _ious(alphas, masks) -> list[float]:
     ],
 )
 def test_box_prompt_masks_match_the_truth(scene, background, moving, target):
-    clip = composite_clip(scene, background, n_frames=10, moving_background=moving)
+    clip = composite_clip(scene, background, n_frames=16, moving_background=moving)
     res = propagate_prompt(clip.frames, Prompt(box=clip.box0))
     ious = _ious(res.alphas, clip.masks)
     assert np.mean(ious) >= target, ious
@@ -47,13 +47,15 @@ def test_box_prompt_masks_match_the_truth(scene, background, moving, target):
 
 
 def test_points_only_and_a_later_prompt_frame():
-    clip = composite_clip("bend", "carphone_pristine", n_frames=6, moving_background=False)
-    ys, xs = np.nonzero(clip.masks[3])
-    i = len(ys) // 2
+    clip = composite_clip("bend", "carphone_pristine", n_frames=8, moving_background=False)
     res = propagate_prompt(clip.frames, Prompt(box=_bbox(clip.masks[3]), frame=3))
-    assert np.mean(_ious(res.alphas, clip.masks)) >= 0.9
-    pts = propagate_prompt(clip.frames[:2], Prompt(fg_points=((int(xs[i]), int(ys[i])),)))
-    assert _iou(pts.alphas[0] > 0.5, clip.masks[0]) >= 0.5  # a point alone gives a coarse mask
+    ious = _ious(res.alphas, clip.masks)
+    assert np.mean(ious) >= 0.9 and ious[3] >= 0.9, ious
+    ys, xs = np.nonzero(clip.masks[0])  # row-major: sorted by y, so these run along the bar
+    fg = tuple((int(xs[i]), int(ys[i])) for i in (len(ys) // 6, len(ys) // 2, 5 * len(ys) // 6))
+    pts = propagate_prompt(clip.frames[:2], Prompt(fg_points=fg))
+    iou = _iou(pts.alphas[0] > 0.5, clip.masks[0])
+    assert iou >= 0.6, iou  # points alone (no box): a coarser mask than a box gives
 
 
 def _bbox(m):
@@ -62,8 +64,8 @@ def _bbox(m):
 
 
 def test_a_cut_to_another_scene_is_held_not_followed():
-    clip = composite_clip("bend", "carphone_pristine", n_frames=6, moving_background=False)
-    other = composite_clip("limb", "bigbuckbunny", n_frames=6, moving_background=False)
+    clip = composite_clip("bend", "carphone_pristine", n_frames=8, moving_background=False)
+    other = composite_clip("limb", "bigbuckbunny", n_frames=8, moving_background=False)
     frames = [*clip.frames[:3], other.frames[3], *clip.frames[4:]]
     res = propagate_prompt(frames, Prompt(box=clip.box0))
     assert 3 in res.held and res.ious[3] < 0.75

@@ -94,8 +94,12 @@ def test_object_covers_a_tenth_and_travels(clip):
     frac = [m.mean() for m in clip.masks]
     assert 0.06 <= min(frac) and max(frac) <= 0.25
     cx = [np.nonzero(m)[1].mean() for m in clip.masks]
-    assert abs(cx[-1] - cx[0]) > 0.4 * 160  # travel 0.45 of the width, plus its own motion
+    assert abs(cx[-1] - cx[0]) > 0.33 * 160  # travel 0.35 of the width, plus its own motion
     assert clip.meta["max_pixel_cover"] <= 0.5
+    wide = composite_clip("bend", "bikes", travel=0.5, coverage=0.06, **SMALL)
+    cxw = [np.nonzero(m)[1].mean() for m in wide.masks]
+    assert abs(cxw[-1] - cxw[0]) > 0.48 * 160
+    assert np.mean([m.mean() for m in wide.masks]) == pytest.approx(0.06, abs=0.015)
 
 
 def test_static_background_is_one_frame_moving_is_the_clip():

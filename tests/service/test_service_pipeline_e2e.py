@@ -79,6 +79,19 @@ def run_pipeline_job(
             names = {a["name"]: a for a in job["artifacts"]}
             last = pipeline_stages[-1]
             assert any(n.startswith(f"{last}/") for n in names), names
+            # the mask preview is announced as soon as preprocess is done, before coarse starts
+            kinds = [
+                (e["type"], e.get("artifact", {}).get("name") or e.get("stage"))
+                for e in events
+                if e["type"] in ("artifact", "stage_started")
+            ]
+            preview = ("artifact", "preprocess/mask_preview.png")
+            assert preview in kinds, kinds
+            if "coarse" in pipeline_stages:
+                assert kinds.index(preview) < kinds.index(("stage_started", "coarse")), kinds
+            png = c.get(names["preprocess/mask_preview.png"]["url"])
+            assert png.content[:8] == b"\x89PNG\r\n\x1a\n"
+            assert png.headers["content-type"] == "image/png"
             for a in list(names.values())[:3]:
                 body = c.get(a["url"]).content
                 assert len(body) == a["size_bytes"]

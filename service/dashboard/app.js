@@ -141,6 +141,8 @@ async function submit(event) {
   }
   const name = document.getElementById("name").value.trim();
   if (name) options.name = name;
+  const box = document.getElementById("box").value.trim();
+  if (box) options.box = box;
   const form = new FormData();
   form.append("video", file);
   form.append("options", JSON.stringify(options));
@@ -155,7 +157,86 @@ async function submit(event) {
   }
 }
 
+// The prompt box: the chosen video's first frame on a canvas; a drag draws the box, which
+// is written to #box in source pixels (x0,y0,x1,y1, ends exclusive), as the API takes it.
+const promptState = { img: null, scale: 1, w: 0, h: 0, start: null, box: null };
+
+function drawPrompt() {
+  const canvas = document.getElementById("first-frame");
+  const ctx = canvas.getContext("2d");
+  if (promptState.img) ctx.drawImage(promptState.img, 0, 0, canvas.width, canvas.height);
+  const b = promptState.box;
+  if (b) {
+    const s = promptState.scale;
+    ctx.strokeStyle = "#ff8c00";
+    ctx.lineWidth = 2;
+    ctx.strokeRect(b[0] * s, b[1] * s, (b[2] - b[0]) * s, (b[3] - b[1]) * s);
+  }
+}
+
+function canvasToSource(event) {
+  const canvas = document.getElementById("first-frame");
+  const r = canvas.getBoundingClientRect();
+  const x = ((event.clientX - r.left) * canvas.width) / r.width / promptState.scale;
+  const y = ((event.clientY - r.top) * canvas.height) / r.height / promptState.scale;
+  return [Math.min(Math.max(x, 0), promptState.w), Math.min(Math.max(y, 0), promptState.h)];
+}
+
+function setBox(a, b) {
+  const box = [
+    Math.floor(Math.min(a[0], b[0])), Math.floor(Math.min(a[1], b[1])),
+    Math.ceil(Math.max(a[0], b[0])), Math.ceil(Math.max(a[1], b[1])),
+  ];
+  if (box[2] - box[0] < 4 || box[3] - box[1] < 4) return;
+  promptState.box = box;
+  document.getElementById("box").value = box.join(",");
+  drawPrompt();
+}
+
+function showFirstFrame() {
+  const file = document.getElementById("file").files[0];
+  const panel = document.getElementById("prompt");
+  promptState.img = null;
+  promptState.box = null;
+  if (!file || !file.type.startsWith("video/")) { panel.hidden = true; return; }
+  const video = document.createElement("video");
+  video.muted = true;
+  video.preload = "auto";
+  video.src = URL.createObjectURL(file);
+  video.addEventListener("loadeddata", () => {
+    promptState.w = video.videoWidth;
+    promptState.h = video.videoHeight;
+    promptState.scale = Math.min(1, 640 / Math.max(video.videoWidth, 1));
+    const canvas = document.getElementById("first-frame");
+    canvas.width = Math.round(video.videoWidth * promptState.scale);
+    canvas.height = Math.round(video.videoHeight * promptState.scale);
+    canvas.dataset.sourceSize = `${video.videoWidth}x${video.videoHeight}`;
+    promptState.img = video;
+    panel.hidden = false;
+    drawPrompt();
+  }, { once: true });
+}
+
+function initPrompt() {
+  const canvas = document.getElementById("first-frame");
+  document.getElementById("file").addEventListener("change", showFirstFrame);
+  canvas.addEventListener("mousedown", (e) => { promptState.start = canvasToSource(e); });
+  canvas.addEventListener("mousemove", (e) => {
+    if (promptState.start) setBox(promptState.start, canvasToSource(e));
+  });
+  window.addEventListener("mouseup", (e) => {
+    if (promptState.start) setBox(promptState.start, canvasToSource(e));
+    promptState.start = null;
+  });
+  document.getElementById("clear-box").addEventListener("click", () => {
+    promptState.box = null;
+    document.getElementById("box").value = "";
+    drawPrompt();
+  });
+}
+
 initKey();
+initPrompt();
 document.getElementById("upload").addEventListener("submit", submit);
 refresh();
 setInterval(refresh, 10000);

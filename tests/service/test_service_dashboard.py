@@ -63,3 +63,52 @@ def test_dashboard_upload_progress_cancel(stack: Stack, videos: dict[str, Path])
     with stack.client() as c:
         states = sorted(j["state"] for j in c.get("/v1/jobs").json()["items"])
     assert states == ["canceled", "succeeded"]
+
+
+def test_dashboard_draws_a_prompt_box_on_the_first_frame(
+    stack: Stack, videos: dict[str, Path]
+) -> None:
+    """The chosen video's first frame appears on a canvas; a drag on it fills the box in
+    source pixels, and the job is created with that box."""
+    if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
+        pytest.skip("needs Chromium")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    stack.start_worker()
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        try:
+            page = browser.new_page()
+            page.goto(f"{stack.api.url}/#key={ALICE}")
+            page.set_input_files("#file", str(videos["good"]))  # 64x48
+            canvas = page.locator("#first-frame")
+            sync_api.expect(canvas).to_have_attribute("data-source-size", "64x48", timeout=15_000)
+            sync_api.expect(page.locator("#prompt")).to_be_visible()
+            # the frame is drawn: the clip is white with a red disc in the middle
+            centre = page.evaluate(
+                "() => Array.from(document.getElementById('first-frame')"
+                ".getContext('2d').getImageData(32, 24, 1, 1).data)"
+            )
+            corner = page.evaluate(
+                "() => Array.from(document.getElementById('first-frame')"
+                ".getContext('2d').getImageData(2, 2, 1, 1).data)"
+            )
+            assert centre[0] > 150 and centre[1] < 120, centre
+            assert min(corner[:3]) > 220, corner
+            bb = canvas.bounding_box()
+            assert bb is not None
+            sx, sy = bb["width"] / 64, bb["height"] / 48
+            page.mouse.move(bb["x"] + 10.2 * sx, bb["y"] + 8.2 * sy)
+            page.mouse.down()
+            page.mouse.move(bb["x"] + 30 * sx, bb["y"] + 20 * sy)
+            page.mouse.move(bb["x"] + 49.6 * sx, bb["y"] + 39.6 * sy)
+            page.mouse.up()
+            box = [int(v) for v in page.input_value("#box").split(",")]
+            assert all(abs(a - b) <= 1 for a, b in zip(box, [10, 8, 50, 40], strict=True)), box
+            page.click("#submit")
+            row = page.locator("#jobs tbody tr").first
+            sync_api.expect(row.locator(".state")).to_have_text("succeeded", timeout=30_000)
+        finally:
+            browser.close()
+    with stack.client() as c:
+        (job,) = c.get("/v1/jobs").json()["items"]
+    assert job["options"]["box"] == box

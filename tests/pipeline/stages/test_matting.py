@@ -385,3 +385,56 @@ def test_resolve_model():
     assert e.value.code == "matting_unavailable" and "/srv" not in str(e.value)
     with pytest.raises(MattingUnavailable, match="registered: none"):
         resolve_model("a", {})
+
+
+class RedIsAlpha(torch.nn.Module):
+    """alpha = the red channel: a "matting model" whose answer is known exactly."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x[:, :1]
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_preprocess_masks_through_a_local_model(tmp_path, fmt):
+    """mask=auto with matting_model_path: the stage loads the file through the real code
+    and the working masks are the model's alpha (a red disc on a dark, textured frame)."""
+    from pipeline.config import preset
+    from pipeline.stages import preprocess
+    from pipeline.stages.context import CollectingSink, StageContext
+    from pipeline.stages.video_io import read_frames
+
+    net = RedIsAlpha().eval()
+    ex = torch.rand(1, 3, 40, 56)
+    if fmt == "onnx":
+        path = _export_onnx(net, ex, tmp_path / "red.onnx", {0: "n", 2: "h", 3: "w"})
+    else:
+        path = tmp_path / "red.pt"
+        torch.jit.trace(net, ex).save(str(path))
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:60, 0:80]
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    import cv2
+
+    for i in range(3):
+        img = (rng.random((60, 80, 3)) * 90).astype(np.uint8)
+        img[..., 0] = 0  # no red in the background
+        disc = (xx - 30 - 5 * i) ** 2 + (yy - 30) ** 2 < 12**2
+        img[disc] = (255, 40, 40)
+        cv2.imwrite(str(folder / f"f{i}.png"), img[..., ::-1])
+    cfg = preset().with_overrides(
+        {"preprocess.matting_model_path": str(path), "preprocess.n_frames": 3,
+         "preprocess.resolution": 64}
+    )  # fmt: skip
+    res = preprocess.run(
+        cfg, StageContext("preprocess", tmp_path / "pp", CollectingSink()),
+        preprocess.Inputs(folder),
+    )  # fmt: skip
+    assert res.record.mask_method == "matting" and res.record.mask_reason
+    assert res.record.mask_details["matting_model"] == path.name
+    decoded = read_frames(folder, 3)
+    choice = preprocess.compute_masks(decoded, cfg.preprocess)
+    for frame, alpha in zip(decoded.frames, choice.alphas, strict=True):
+        assert alpha.shape == frame.shape[:2]
+        np.testing.assert_allclose(alpha, frame[..., 0] / 255.0, atol=1e-5)
+    assert res.frames.masks.shape == (3, 64, 64) and 0.02 < res.frames.masks.mean() < 0.5

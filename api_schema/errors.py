@@ -52,8 +52,6 @@ class ErrorCode(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
     stage_timeout = "stage_timeout"
     worker_lost = "worker_lost"
     invalid_input = "invalid_input"
-    needs_prompt = "needs_prompt"  # the camera moves: give a box (options.box)
-    no_foreground = "no_foreground"
 
 
 ERROR_STATUS: dict[ErrorCode, int] = {

@@ -368,6 +368,32 @@ def _grabcut_anchored(
     return (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
 
 
+def _accept(
+    refined: np.ndarray | None, ref: np.ndarray, area: int, min_iou: float, max_change: float
+) -> bool:
+    """The consistency check: close to the propagated mask and of a similar area."""
+    if refined is None or not refined.any():
+        return False
+    change = abs(int(refined.sum()) - area) / max(area, 1)
+    return _iou(refined, ref) >= min_iou and change <= max_change
+
+
+def _shift(prev: np.ndarray, flow_st: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """``prev`` (frame s) translated by the median flow s -> t over its consistent pixels."""
+    import cv2
+
+    sel = prev & ok
+    if sel.sum() < 10:
+        sel = prev
+    if not sel.any():
+        return prev
+    dx, dy = (float(np.median(flow_st[..., i][sel])) for i in (0, 1))
+    h, w = prev.shape
+    m = np.float32([[1, 0, dx], [0, 1, dy]])
+    out = cv2.warpAffine(prev.astype(np.uint8), m, (w, h), flags=cv2.INTER_NEAREST)
+    return out > 0
+
+
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
     u = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / u) if u else 1.0
@@ -449,17 +475,24 @@ def propagate_prompt(
             area = max(int(prev.sum()), 1)
             band = max(2, int(round(0.04 * np.sqrt(area))))
             refined = refine_frame(small[t], warped, consistent, band, fg_model=fg_model)
-            ok = refined is not None
             iou = _iou(refined, hard) if refined is not None else 0.0
-            if ok and refined is not None:
-                change = abs(int(refined.sum()) - area) / area
-                ok = iou >= min_iou and change <= max_area_change
             ious[t] = iou
-            if ok and refined is not None:
+            if _accept(refined, hard, area, min_iou, max_area_change):
                 masks[t] = refined
             else:
+                # The dense flow broke (fast camera, motion blur, a cut): move the previous
+                # mask rigidly by the median flow of its consistent pixels and refine that;
+                # if that fails too, hold the moved mask rather than the broken warp.
                 held.append(t)
-                masks[t] = _clean(hard) if hard.any() else prev
+                moved = _shift(prev, flow_st, _fb_ok(flow_st, flow_ts, tol=1.0))
+                again = refine_frame(
+                    small[t], moved.astype(np.float32), np.ones_like(moved), band,
+                    fg_model=fg_model,
+                )  # fmt: skip
+                if _accept(again, moved, area, min_iou, max_area_change):
+                    masks[t] = again
+                else:
+                    masks[t] = moved if moved.any() else prev
             done += 1
             if progress is not None:
                 progress(done, len(frames))

@@ -18,7 +18,9 @@ Methods:
 - ``bgmodel_gc``: the same with GrabCut refinement; ``bgmodel_1pass``: one median pass only;
 - ``prompt``: ``pipeline.stages.prompt.prompt_masks(frames, box0, frame=0)`` (a box prompt on
   frame 0), skipped with a note when that module cannot be imported; ``prompt_motion``: the
-  same with motion seeds on the prompt frame (``preprocess.prompt_motion``).
+  same with motion seeds on the prompt frame (``preprocess.prompt_motion``);
+  ``prompt_nobg``: without the still-camera background evidence
+  (``preprocess.prompt_background=false``).
 
 Columns (JSON rows have all of them, one per scene x background x camera x method):
 ``iou_mean`` / ``iou_min`` over the frames, ``seconds`` (the method's time for the clip),
@@ -46,8 +48,10 @@ import numpy as np
 SCENES = ("bend", "limb", "twist", "turn", "swing")
 BACKGROUNDS = ("carphone_pristine", "bikes", "bigbuckbunny")
 CAMERAS = ("static", "moving")
-METHODS = ("uniform", "bgmodel", "bgmodel_gc", "bgmodel_1pass", "prompt", "prompt_motion")
-DEFAULT_METHODS = ("uniform", "bgmodel", "prompt", "prompt_motion")
+METHODS = (
+    "uniform", "bgmodel", "bgmodel_gc", "bgmodel_1pass", "prompt", "prompt_nobg", "prompt_motion"
+)  # fmt: skip
+DEFAULT_METHODS = ("uniform", "bgmodel", "prompt", "prompt_nobg", "prompt_motion")
 QUICK = {"scenes": "bend,twist", "backgrounds": "carphone_pristine,bikes"}
 TARGET = 0.90
 
@@ -97,6 +101,8 @@ def run_method(method: str, clip, prompt) -> list[np.ndarray]:
             return background_model_masks(clip.frames, passes=1)
         case "prompt":
             return list(prompt(list(clip.frames), tuple(clip.box0), frame=0))
+        case "prompt_nobg":
+            return list(prompt(list(clip.frames), tuple(clip.box0), frame=0, background=False))
         case "prompt_motion":
             return list(prompt(list(clip.frames), tuple(clip.box0), frame=0, motion=True))
     raise ValueError(method)

@@ -59,6 +59,11 @@ class PreprocessConfig(_Section):
         (), description="prompt points on the background, 'x,y;x,y' (source pixels)"
     )
     prompt_frame: int = Field(0, ge=0, description="sampled frame the prompt is drawn on")
+    prompt_background: bool = Field(
+        True,
+        description="with a still camera, pixels the temporal background model calls object "
+        "are sure object for the prompt's GrabCut (keeps parts coloured like the background)",
+    )
     prompt_motion: bool = Field(
         False,
         description="also seed the prompt frame's mask with pixels that move against the "

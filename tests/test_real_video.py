@@ -38,13 +38,12 @@ def test_a_moving_camera_without_a_prompt_fails_fast_with_needs_prompt(tmp_path,
     assert time.perf_counter() - t0 < 60  # decoding 16 frames + one flow pass, no 3D work
 
 
-def test_carphone_without_a_prompt_uses_the_still_camera_background_model(tmp_path, carphone):
-    out = tmp_path / "job"
-    assert main(["run", str(carphone), "--out", str(out), "--until", "preprocess"]) == 0
-    rec = json.loads((out / "preprocess" / "record.json").read_text())
-    assert rec["mask_method"] == "temporal" and "camera is still" in rec["mask_reason"]
-    assert rec["mask_details"]["camera_motion_px"] < 0.3
-    assert rec["mask_details"]["border_noise"] > 0.05  # not a uniform backdrop
+def test_carphone_without_a_prompt_needs_one(tmp_path, capsys, carphone):
+    """The camera is fixed in the car (median flow 0), but the person and the windows move
+    on about half of the pixels: too much for a temporal median, so auto asks for a box."""
+    code = main(["run", str(carphone), "--out", str(tmp_path / "job"), "--until", "preprocess"])
+    err = capsys.readouterr().err
+    assert code == 2 and "needs_prompt" in err and "of the pixels move" in err
 
 
 def test_carphone_prompt_outside_the_frame_is_a_clear_error(tmp_path, capsys, carphone):

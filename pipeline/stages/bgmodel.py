@@ -55,6 +55,12 @@ DIST_FLOOR = 0.04  # floor of the colour-distance scale (RGB distance, [0, 1] un
 LOW, HIGH = 1.5, 3.0  # hysteresis thresholds in units of the scale
 
 
+# Share of pixels that may move for a clip to count as a still scene for the background
+# model: static composites (an object a tenth of the frame) measure 0.13-0.17; carphone,
+# whose camera sits in a car while the person and the windows move, 0.49.
+MAX_MOVING_FRAC = 0.35
+
+
 @dataclass(frozen=True)
 class CameraMotion:
     """``median_px``: median over consecutive frame pairs of the median per-pixel flow
@@ -305,3 +311,8 @@ def background_model_masks(
             m = masks_mod.grabcut_refine(np.ascontiguousarray(rgb), m)
         out.append(pixel_background_alpha(f, m, bg) if soft and m.any() else m.astype(np.float32))
     return out
+
+
+def clearly_still(motion: CameraMotion, still_px: float = STILL_THRESHOLD_PX) -> bool:
+    """A still camera *and* a mostly still scene: what a temporal median needs."""
+    return motion.median_px < still_px and motion.moving_frac < MAX_MOVING_FRAC

@@ -189,19 +189,28 @@ def compute_masks(decoded: DecodedFrames, cfg: PreprocessConfig, progress=None) 
             else:
                 motion = bgmodel.camera_motion(frames)
                 details["camera_motion_px"] = round(float(motion.median_px), 3)
-                if len(frames) >= 3 and motion.median_px < cfg.still_px:
+                details["moving_frac"] = round(float(motion.moving_frac), 3)
+                if len(frames) >= 3 and bgmodel.clearly_still(motion, cfg.still_px):
                     method = "temporal"
                     reason = (
                         f"the border is not uniform ({frac:.0%} near one colour) and the camera "
-                        f"is still (median flow {motion.median_px:.2f} px < {cfg.still_px})"
+                        f"is still (median flow {motion.median_px:.2f} px < {cfg.still_px}, "
+                        f"{motion.moving_frac:.0%} of the pixels move)"
                     )
                 else:
-                    why = (
-                        f"the camera moves (median flow {motion.median_px:.2f} px between "
-                        f"sampled frames, still below {cfg.still_px})"
-                        if len(frames) >= 3
-                        else "too few frames for a background model"
-                    )
+                    if len(frames) < 3:
+                        why = "too few frames for a background model"
+                    elif motion.median_px >= cfg.still_px:
+                        why = (
+                            f"the camera moves (median flow {motion.median_px:.2f} px between "
+                            f"sampled frames, still below {cfg.still_px})"
+                        )
+                    else:
+                        why = (
+                            f"{motion.moving_frac:.0%} of the pixels move between sampled frames "
+                            f"(a background model needs most of the frame still, < "
+                            f"{bgmodel.MAX_MOVING_FRAC:.0%})"
+                        )
                     raise NeedsPrompt(
                         f"cannot find the object on its own: the background is not uniform "
                         f"and {why}. Give a box around the object on the first sampled frame: "
@@ -221,7 +230,12 @@ def compute_masks(decoded: DecodedFrames, cfg: PreprocessConfig, progress=None) 
                     "--set preprocess.box=x0,y0,x1,y1"
                 )
             res = prompt_mod.propagate_prompt(
-                frames, prompt, motion=cfg.prompt_motion, progress=progress
+                frames,
+                prompt,
+                motion=cfg.prompt_motion,
+                background=cfg.prompt_background,
+                still_px=cfg.still_px,
+                progress=progress,
             )
             details.update(prompt_held=res.held, prompt_frame=prompt.frame)
             return MaskChoice(res.alphas, "prompt", reason, None, details)

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from pipeline.stages import bgmodel
 from pipeline.stages.errors import NoForeground, PromptOutsideFrame
 from pipeline.stages.masks import largest_component
 from pipeline.tracking.flow import dense_flow
@@ -301,6 +302,8 @@ def refine_frame(
     band: int,
     iters: int = 3,
     fg_model: np.ndarray | None = None,
+    extra_fg: np.ndarray | None = None,
+    extra_bg: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """GrabCut on one frame from the trimap of a warped mask (working scale); with
     ``fg_model`` the object's colour model is held at the prompt frame's."""
@@ -317,6 +320,11 @@ def refine_frame(
     # background (the object moved off them): GrabCut decides them with a background prior.
     gc[hard & consistent] = cv2.GC_PR_FGD
     gc[sure_fg] = cv2.GC_FGD
+    if extra_bg is not None:  # still camera: what the background model calls background
+        gc[extra_bg & hard & ~sure_fg] = cv2.GC_PR_BGD
+        gc[extra_bg & ~consistent] = cv2.GC_BGD  # disoccluded background: certain
+    if extra_fg is not None:  # still-camera evidence, within reach of the warped mask
+        gc[extra_fg & near] = cv2.GC_FGD
     if fg_model is None:
         m = _grabcut(rgb_u8, gc, None, iters)
     else:
@@ -368,6 +376,32 @@ def _grabcut_anchored(
     return (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
 
 
+def still_evidence(frames: Sequence[np.ndarray], still_px: float) -> list[np.ndarray] | None:
+    """Sure-object pixels per frame from the temporal background model, when the camera is
+    still and the scene mostly still (``bgmodel.clearly_still``) and there are >= 3 frames; else
+    None. Eroded by 2 px they are hard labels for GrabCut, and within reach of the
+    propagated mask they are added to it: its misses (an object that covers a pixel in most
+    frames) stay GrabCut's to decide, its hits keep object parts coloured like the
+    background (a green leg on grass)."""
+    if len(frames) < 3 or not bgmodel.clearly_still(bgmodel.camera_motion(frames), still_px):
+        return None
+    alphas = bgmodel.background_model_masks(frames, soft=False)
+    return [a > 0.5 for a in alphas]
+
+
+def _with_evidence(mask: np.ndarray, evidence: np.ndarray) -> np.ndarray:
+    """``mask`` plus the background model's object pixels that touch it (its components
+    that overlap the mask dilated by 2 px; unconnected changes elsewhere stay out)."""
+    if not mask.any():
+        return mask
+    near = ndimage.binary_dilation(mask, _disk(2))
+    lab, n = ndimage.label(evidence)
+    if n == 0:
+        return mask
+    hit = np.unique(lab[near & (lab > 0)])
+    return mask | np.isin(lab, hit[hit > 0])
+
+
 def _accept(
     refined: np.ndarray | None, ref: np.ndarray, area: int, min_iou: float, max_change: float
 ) -> bool:
@@ -405,23 +439,12 @@ def prompt_masks(
     frame: int = 0,
     fg_points: Sequence[Point] = (),
     bg_points: Sequence[Point] = (),
-    *,
-    max_side: int = 480,
-    min_iou: float = 0.75,
-    max_area_change: float = 0.35,
-    motion: bool = False,
-    progress=None,
+    **options,
 ) -> list[np.ndarray]:
-    """Per-frame float32 alphas [H, W] for ``frames`` from a prompt on ``frames[frame]``."""
-    return propagate_prompt(
-        frames,
-        Prompt(box, tuple(map(tuple, fg_points)), tuple(map(tuple, bg_points)), frame),  # type: ignore[arg-type]
-        max_side=max_side,
-        min_iou=min_iou,
-        max_area_change=max_area_change,
-        motion=motion,
-        progress=progress,
-    ).alphas
+    """Per-frame float32 alphas [H, W] for ``frames`` from a prompt on ``frames[frame]``;
+    ``options`` are :func:`propagate_prompt`'s keywords."""
+    prompt = Prompt(box, tuple(map(tuple, fg_points)), tuple(map(tuple, bg_points)), frame)  # type: ignore[arg-type]
+    return propagate_prompt(frames, prompt, **options).alphas
 
 
 def propagate_prompt(
@@ -433,6 +456,8 @@ def propagate_prompt(
     max_area_change: float = 0.35,
     motion: bool = False,
     anchor: bool = True,
+    background: bool = True,
+    still_px: float = bgmodel.STILL_THRESHOLD_PX,
     progress=None,
 ) -> PromptResult:
     """Key-frame GrabCut + flow propagation with per-frame refinement; see the module doc."""
@@ -457,7 +482,13 @@ def propagate_prompt(
         x0, y0, x1, y1 = prompt.box
         rect = (int(x0 * s), int(y0 * s), int(np.ceil(x1 * s)), int(np.ceil(y1 * s)))
         seeds = motion_seeds(small[k], small[k + 1 if k + 1 < len(frames) else k - 1], rect)
+    evidence = still_evidence(small, still_px) if background else None
+    if evidence is not None:
+        sure = [ndimage.binary_erosion(e, _disk(2)) for e in evidence]
+        seeds = sure[k] if seeds is None else seeds | sure[k]
     masks[k] = key_mask(small[k], prompt, s, seeds=seeds)
+    if evidence is not None:
+        masks[k] = _with_evidence(masks[k], evidence[k])
     fg_model = colour_model(small[k], masks[k]) if anchor else None
     ious = [1.0] * len(frames)
     held: list[int] = []
@@ -474,7 +505,12 @@ def propagate_prompt(
             hard = warped > 0.5
             area = max(int(prev.sum()), 1)
             band = max(2, int(round(0.04 * np.sqrt(area))))
-            refined = refine_frame(small[t], warped, consistent, band, fg_model=fg_model)
+            extra = sure[t] if evidence is not None else None
+            not_obj = None if evidence is None else ~ndimage.binary_dilation(evidence[t], _disk(2))
+            refined = refine_frame(
+                small[t], warped, consistent, band, fg_model=fg_model, extra_fg=extra,
+                extra_bg=not_obj,
+            )  # fmt: skip
             iou = _iou(refined, hard) if refined is not None else 0.0
             ious[t] = iou
             if _accept(refined, hard, area, min_iou, max_area_change):
@@ -487,12 +523,14 @@ def propagate_prompt(
                 moved = _shift(prev, flow_st, _fb_ok(flow_st, flow_ts, tol=1.0))
                 again = refine_frame(
                     small[t], moved.astype(np.float32), np.ones_like(moved), band,
-                    fg_model=fg_model,
+                    fg_model=fg_model, extra_fg=extra, extra_bg=not_obj,
                 )  # fmt: skip
                 if _accept(again, moved, area, min_iou, max_area_change):
                     masks[t] = again
                 else:
                     masks[t] = moved if moved.any() else prev
+            if evidence is not None:
+                masks[t] = _with_evidence(masks[t], evidence[t])
             done += 1
             if progress is not None:
                 progress(done, len(frames))

@@ -197,6 +197,13 @@ class StageProgress(BaseModel):
     total: int
 
 
+class MaskInfo(BaseModel):
+    """How preprocess found the object (``preprocess/record.json`` has the measurements)."""
+
+    method: str = Field(description="alpha | prompt | matting | background | temporal")
+    reason: str = Field(description="why this method was used")
+
+
 class JobPublic(BaseModel):
     """A job as its owner sees it."""
 
@@ -220,6 +227,7 @@ class JobPublic(BaseModel):
     finished_at: datetime | None = None
     cancel_requested: bool = False
     artifacts: list[ArtifactPublic] = Field(default_factory=list)
+    mask: MaskInfo | None = Field(default=None, description="set once preprocess has run")
     events_url: str
     last_event_id: str | None = Field(
         default=None, description="id of the newest event of this job"

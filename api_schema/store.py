@@ -34,7 +34,7 @@ from pydantic import BaseModel, Field
 
 from api_schema.errors import ErrorBody
 from api_schema.events import Event, EventAdapter
-from api_schema.jobs import TERMINAL_STATES, InputInfo, JobOptions, JobState
+from api_schema.jobs import TERMINAL_STATES, InputInfo, JobOptions, JobState, MaskInfo
 
 EVENTS_MAXLEN = 10_000
 TERMINAL_NAMES = tuple(s.value for s in TERMINAL_STATES)
@@ -128,6 +128,7 @@ class JobRecord(BaseModel):
     rq_ids: list[str] = Field(default_factory=list)
     last_failure: str | None = None
     terminal_event_id: str | None = None
+    mask: MaskInfo | None = None
 
     @property
     def batch(self) -> str | None:
@@ -158,7 +159,7 @@ class JobRecord(BaseModel):
         return cls.model_validate(data)
 
 
-_JSON_FIELDS = frozenset({"stages", "error", "options", "input", "rq_ids"})
+_JSON_FIELDS = frozenset({"stages", "error", "options", "input", "rq_ids", "mask"})
 
 
 def encode_fields(values: dict[str, Any]) -> dict[str, str]:

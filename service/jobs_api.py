@@ -84,6 +84,7 @@ def to_public(
         finished_at=rec.finished_at,
         cancel_requested=rec.cancel_requested,
         artifacts=artifacts,
+        mask=rec.mask,
         events_url=f"{base}/events",
         last_event_id=last_event_id,
     )

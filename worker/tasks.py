@@ -18,10 +18,12 @@ cancel flag, the worker's shutdown request and the lease, and records the outcom
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
 import traceback
+from pathlib import Path
 from typing import Any
 
 from rq import Retry
@@ -31,7 +33,8 @@ from rq.timeouts import JobTimeoutException
 
 from api_schema import ErrorBody, JobState, LogEvent, StatusEvent
 from api_schema.errors import ErrorCode
-from api_schema.store import JobRecord, utcnow
+from api_schema.jobs import MaskInfo
+from api_schema.store import JobRecord, encode_fields, utcnow
 from worker import artifacts, rq_glue
 from worker.lease import Lease, LeaseBusy
 from worker.settings import WorkerSettings
@@ -175,6 +178,8 @@ class StageTask:
             code = str(getattr(exc, "code", ErrorCode.stage_failed.value))
             return self._failed(rec, stage, code, getattr(exc, "message", str(exc)), rq_job)
         artifacts.register_stage(self.store, rec, stage, job_dir)
+        if stage == "preprocess":
+            self._record_mask(rec, job_dir)
         fresh = self.store.get(rec.id) or rec
         if stage == rec.stages[-1]:
             self.store.finish(fresh, JobState.succeeded, stage, progress=1.0)
@@ -182,6 +187,18 @@ class StageTask:
             self._canceled(fresh, stage, rq_job)
             return {"canceled": True}
         return {"stage": stage, "attempt": attempt}
+
+    def _record_mask(self, rec: JobRecord, job_dir: Path) -> None:
+        """Copy how preprocess found the object into the job record (``mask``)."""
+        try:
+            crop = json.loads((job_dir / "preprocess" / "record.json").read_text())
+            info = MaskInfo(
+                method=str(crop["mask_method"]), reason=str(crop.get("mask_reason", ""))
+            )
+        except (OSError, ValueError, KeyError, TypeError):
+            return  # a stub runner, or an older record: nothing to copy
+        fields: dict[Any, Any] = encode_fields({"mask": info.model_dump(mode="json")})
+        self.store.r.hset(self.store.keys.job(rec.id), mapping=fields)
 
     def _canceled(
         self, rec: JobRecord, stage: str, rq_job: Job | None, step: int | None = None

@@ -89,6 +89,9 @@ def run_pipeline_job(
             assert preview in kinds, kinds
             if "coarse" in pipeline_stages:
                 assert kinds.index(preview) < kinds.index(("stage_started", "coarse")), kinds
+            # the job record says how the object was found (a render on white: its border)
+            assert job["mask"]["method"] == "background", job["mask"]
+            assert "border is one colour" in job["mask"]["reason"]
             png = c.get(names["preprocess/mask_preview.png"]["url"])
             assert png.content[:8] == b"\x89PNG\r\n\x1a\n"
             assert png.headers["content-type"] == "image/png"

@@ -225,19 +225,7 @@ def pixel_background_alpha(
     [0, 1], in a band of ``band`` px around the boundary; elsewhere, and where f is too
     close to the background to tell, the hard mask stays (``masks.background_alpha`` with a
     per-pixel background)."""
-    hard = np.asarray(mask, bool)
-    rgb = _float_rgb(img)
-    disk2 = _disk(2)
-    core = ndimage.binary_erosion(hard, disk2, border_value=1)
-    if not core.any():
-        return hard.astype(np.float32)
-    zone = ndimage.binary_dilation(hard, _disk(band)) & ~core
-    _, (iy, ix) = ndimage.distance_transform_edt(~core, return_indices=True)
-    d = rgb[iy, ix] - bg
-    n2 = np.einsum("ijk,ijk->ij", d, d)
-    a = np.einsum("ijk,ijk->ij", rgb - bg, d) / np.maximum(n2, 1e-6)
-    a = np.where(n2 < 0.01, hard, np.clip(a, 0.0, 1.0))
-    return np.where(zone, a, hard).astype(np.float32)
+    return masks_mod.background_alpha(img, mask, bg, band=band)
 
 
 def _disk(r: int) -> np.ndarray:

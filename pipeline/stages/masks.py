@@ -148,7 +148,9 @@ def background_alpha(
     if hard.shape != img.shape[:2]:
         raise ValueError(f"mask shape {hard.shape} does not match img {img.shape[:2]}")
     rgb = _as_float_rgb(img)
-    bg = np.asarray(background, dtype=np.float32)
+    bg = np.asarray(background, dtype=np.float32)  # [3], or per pixel [H, W, 3]
+    if bg.shape not in ((3,), (*hard.shape, 3)):
+        raise ValueError(f"background must be [3] or [H, W, 3], got {bg.shape}")
     core = ndimage.binary_erosion(hard, _disk(2), border_value=1)
     if not core.any():  # a very thin object: a 1 px erosion, or nothing to key against
         core = ndimage.binary_erosion(hard, _disk(1), border_value=1)

@@ -151,3 +151,18 @@ def test_transition_argv_layout() -> None:
     argv = transition_argv(JobState.running, "*", ev, {"stage": "coarse"})
     assert argv[:3] == ["running", "*", "log"] and argv[5:] == ["stage", "coarse"]
     assert transition_argv(None, "any", None)[:4] == ["", "any", "", ""]
+
+
+def test_prompt_options_from_submit_sets() -> None:
+    """`dm4d submit --set box=x0,y0,x1,y1 --set fg_points=x,y;x,y` reach JobOptions as the
+    API would parse them (text or JSON arrays); bad prompts are validation errors."""
+    from service.cli import parse_sets
+
+    sets = parse_sets(["box=30,12,156,144", "fg_points=92,22;60,120", "bg_points=[[1,2]]"])
+    opts = JobOptions.model_validate_json(json.dumps(sets))
+    assert opts.box == (30, 12, 156, 144)
+    assert opts.fg_points == [(92, 22), (60, 120)] and opts.bg_points == [(1, 2)]
+    for bad in ({"box": "30,12,156"}, {"box": [5, 5, 2, 9]}, {"fg_points": "1,2,3"},
+                {"box": [-1, 0, 4, 4]}, {"matting_model": "../x"}):  # fmt: skip
+        with pytest.raises(ValidationError):
+            JobOptions.model_validate_json(json.dumps(bad))

@@ -9,7 +9,6 @@ cannot flood the stream. On a stage's second or later attempt the sink first emi
 from __future__ import annotations
 
 import logging
-import os
 import time
 from pathlib import Path
 from typing import Any, Protocol
@@ -22,6 +21,7 @@ from api_schema import (
     StageStartedEvent,
 )
 from api_schema.store import JobRecord, utcnow
+from pipeline import fileio
 from worker.store import WorkerStore
 
 log = logging.getLogger(__name__)
@@ -159,7 +159,5 @@ class RedisProgressSink:
 
         folder = self.job_dir / "previews"
         folder.mkdir(parents=True, exist_ok=True)
-        tmp = folder / f".{stage}.png.tmp"
-        tmp.write_bytes(png)
-        os.replace(tmp, folder / f"{stage}.png")
+        fileio.atomic_write_bytes(folder / f"{stage}.png", png)
         register(self.store, self.rec, f"previews/{stage}.png", stage, self.job_dir, announce=False)

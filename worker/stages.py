@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import importlib
 import json
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
 from api_schema import JobOptions
+from pipeline import fileio
 
 # The pipeline is imported by name, lazily: only the work-horse needs it (the forking
 # worker parent must never import torch), and its types stay out of this package's API.
@@ -120,6 +120,4 @@ def write_config(job_dir: Path, config: PipelineConfig) -> None:
     text = json.dumps(config.model_dump(mode="json"), indent=2, sort_keys=True)
     if path.exists() and path.read_text() == text:
         return
-    tmp = job_dir / ".config.json.tmp"
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    fileio.atomic_write_text(path, text)

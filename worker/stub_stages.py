@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline import fileio
+
 STAGE_ORDER = ("preprocess", "coarse", "refine", "tracks", "dynamic", "export")
 CODE_VERSION = "stub-1"
 
@@ -43,9 +45,7 @@ class StubProgress:
 
 
 def _atomic_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, sort_keys=True))
-    os.replace(tmp, path)
+    fileio.atomic_write_text(path, json.dumps(data, sort_keys=True))
 
 
 def _file_hash(path: Path) -> str:
@@ -63,18 +63,17 @@ def _steps(config: Any, stage: str) -> int:
 def _write_usd(path: Path) -> None:
     from pxr import Usd, UsdGeom
 
-    tmp = path.with_name("result.partial.usdc")
-    stage = Usd.Stage.CreateNew(str(tmp))
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    root = UsdGeom.Xform.Define(stage, "/Result")
-    stage.SetDefaultPrim(root.GetPrim())
-    mesh = UsdGeom.Mesh.Define(stage, "/Result/Mesh")
-    mesh.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 1, 0)])
-    mesh.CreateFaceVertexCountsAttr([3])
-    mesh.CreateFaceVertexIndicesAttr([0, 1, 2])
-    stage.GetRootLayer().Save()
-    del stage
-    os.replace(tmp, path)
+    with fileio.atomic_path(path) as tmp:
+        stage = Usd.Stage.CreateNew(str(tmp))
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        root = UsdGeom.Xform.Define(stage, "/Result")
+        stage.SetDefaultPrim(root.GetPrim())
+        mesh = UsdGeom.Mesh.Define(stage, "/Result/Mesh")
+        mesh.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 1, 0)])
+        mesh.CreateFaceVertexCountsAttr([3])
+        mesh.CreateFaceVertexIndicesAttr([0, 1, 2])
+        stage.GetRootLayer().Save()
+        del stage
 
 
 def run_stage(

@@ -16,8 +16,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -26,6 +24,7 @@ import numpy as np
 import torch
 from jaxtyping import Float
 
+from pipeline import fileio
 from pipeline.deform.errors import DeformError
 from pipeline.geometry.geodesic import nearest_sources
 from pipeline.geometry.sampling import farthest_point_sampling
@@ -148,9 +147,7 @@ def save_graph(
         "mesh_digest": mesh_digest(mesh) if mesh is not None else None,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
-    os.close(fd)
-    try:
+    with fileio.atomic_path(path) as tmp:
         np.savez(
             tmp,
             node_positions=graph.node_positions.detach().cpu().numpy(),
@@ -159,10 +156,6 @@ def save_graph(
             weights=graph.weights.detach().cpu().numpy(),
             meta=np.array(json.dumps(meta)),
         )
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return path
 
 

@@ -15,7 +15,6 @@ Gaussians are not part of glTF core; the GLB carries the mesh only.
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from pipeline import fileio
 from pipeline.export.errors import ExportError
 from pipeline.export.result import (
     AnimatedResult,
@@ -192,9 +192,8 @@ def write_glb(
     )
     gltf.set_binary_blob(b"".join(blob.parts))
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f"{path.stem}.partial.glb")
-    gltf.save_binary(str(partial))
-    os.replace(partial, path)
+    with fileio.atomic_path(path) as partial:
+        gltf.save_binary(str(partial))
     log.info("wrote %s: %d frames, %.1f MB", path, T, path.stat().st_size / 1e6)
     return WrittenGlb(path, T, n_targets, path.stat().st_size)
 
@@ -308,8 +307,9 @@ def write_mesh_sequence(
     paths = []
     for t, frame in enumerate(stream.checked()):
         p = out / f"{stem}_{t:04d}.{fmt}"
-        tmp = p.with_name(p.name + ".partial")
-        writer(tmp, frame.verts, _normals(frame.verts, faces_t), static.vert_colors, static.faces)
-        os.replace(tmp, p)
+        with fileio.atomic_path(p) as tmp:
+            writer(
+                tmp, frame.verts, _normals(frame.verts, faces_t), static.vert_colors, static.faces
+            )
         paths.append(p)
     return paths

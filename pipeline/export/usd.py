@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -37,6 +36,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from pipeline import fileio
 from pipeline.export.binding import FACE_FRAME_CONVENTION
 from pipeline.export.errors import ExportError, Problem
 from pipeline.export.result import (
@@ -136,7 +136,7 @@ class WrittenUsd:
 
 
 def _partial_path(path: Path) -> Path:
-    return path.with_name(f"{path.stem}.partial{path.suffix}")
+    return fileio.partial_path(path)
 
 
 def _png_bytes(thumbnail: bytes | str | Path) -> bytes:
@@ -144,12 +144,6 @@ def _png_bytes(thumbnail: bytes | str | Path) -> bytes:
     if not isinstance(data, bytes) or not data.startswith(b"\x89PNG\r\n\x1a\n"):
         raise ExportError("thumbnail must be PNG bytes or the path of a PNG file")
     return data
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f"{path.name}.partial")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 class _Writer:
@@ -338,35 +332,32 @@ def write_usd(
     thumb_path = None
     if png is not None:
         thumb_path = path.with_name(f"{path.stem}_thumbnail.png")
-        _atomic_write_bytes(thumb_path, png)
-    partial = _partial_path(path)
-    if partial.exists():
-        partial.unlink()
-    thumb_ref = f"./{thumb_path.name}" if thumb_path is not None else None
-    writer = _Writer(partial, stream.static, guide_points, thumb_ref)
-    n = 0
-    try:
-        for t, frame in enumerate(stream.checked()):
-            writer.add(t, frame)
-            n = t + 1
-            if n % save_every == 0:
-                writer.stage.Save()
-        writer.finish(n)
-    finally:
-        del writer  # release the stage (and its layer) before checking / renaming
+        fileio.atomic_write_bytes(thumb_path, png)
+    with fileio.atomic_path(path, keep_on_error=True) as partial:
+        thumb_ref = f"./{thumb_path.name}" if thumb_path is not None else None
+        writer = _Writer(partial, stream.static, guide_points, thumb_ref)
+        n = 0
+        try:
+            for t, frame in enumerate(stream.checked()):
+                writer.add(t, frame)
+                n = t + 1
+                if n % save_every == 0:
+                    writer.stage.Save()
+            writer.finish(n)
+        finally:
+            del writer  # release the stage (and its layer) before checking / renaming
 
-    warnings: tuple[Problem, ...] = ()
-    if validate:
-        problems = validate_usd(partial, check_binding=check_binding)
-        errors = [p for p in problems if p.severity == "error"]
-        if errors:
-            lines = "\n  ".join(str(p) for p in errors[:20])
-            more = f"\n  ... and {len(errors) - 20} more" if len(errors) > 20 else ""
-            raise ExportError(
-                f"{partial} failed validation ({len(errors)} errors):\n  {lines}{more}"
-            )
-        warnings = tuple(problems)
-    os.replace(partial, path)
+        warnings: tuple[Problem, ...] = ()
+        if validate:
+            problems = validate_usd(partial, check_binding=check_binding)
+            errors = [p for p in problems if p.severity == "error"]
+            if errors:
+                lines = "\n  ".join(str(p) for p in errors[:20])
+                more = f"\n  ... and {len(errors) - 20} more" if len(errors) > 20 else ""
+                raise ExportError(
+                    f"{partial} failed validation ({len(errors)} errors):\n  {lines}{more}"
+                )
+            warnings = tuple(problems)
     _reload_if_open(path)
     seconds = time.perf_counter() - t0
     log.info("wrote %s: %d frames, %.1f MB, %.2f s", path, n, path.stat().st_size / 1e6, seconds)
@@ -396,15 +387,12 @@ def write_usdz(usdc_path: str | Path, usdz_path: str | Path | None = None) -> Pa
     dst = Path(usdz_path) if usdz_path is not None else src.with_suffix(".usdz")
     if dst.suffix != ".usdz":
         raise ExportError(f"usdz_path must end in .usdz, got {dst}")
-    partial = dst.with_name(f"{dst.stem}.partial.usdz")
-    if partial.exists():
-        partial.unlink()
-    if not UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(str(src)), str(partial)):
-        raise ExportError(f"UsdUtils.CreateNewUsdzPackage failed for {src}")
-    problems = [p for p in _usd_validators(partial, package=True) if p.severity == "error"]
-    if problems:
-        raise ExportError(f"{partial} failed validation: " + "; ".join(map(str, problems)))
-    os.replace(partial, dst)
+    with fileio.atomic_path(dst, keep_on_error=True) as partial:
+        if not UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(str(src)), str(partial)):
+            raise ExportError(f"UsdUtils.CreateNewUsdzPackage failed for {src}")
+        problems = [p for p in _usd_validators(partial, package=True) if p.severity == "error"]
+        if problems:
+            raise ExportError(f"{partial} failed validation: " + "; ".join(map(str, problems)))
     _reload_if_open(dst)
     return dst
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import io
 import logging
-import os
 from collections.abc import Callable, Iterable, Iterator
 from fractions import Fraction
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline import fileio
 from pipeline.conventions.cameras import DEFAULT_DISTANCE, DEFAULT_FOV_Y_DEG, OrbitCamera
 from pipeline.export.binding import frame_gaussians
 from pipeline.export.errors import ExportError
@@ -71,32 +71,31 @@ def write_mp4(
         raise ExportError(f"frames must have shape (T, H, W, 3), got {frames.shape}")
     rate = Fraction(fps).limit_denominator(1001)
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f"{path.stem}.partial.mp4")
-    n = 0
-    size: tuple[int, int] | None = None
-    with av.open(str(partial), "w", format="mp4", options={"movflags": "+faststart"}) as box:
-        stream = None
-        for k, img in enumerate(frames):
-            f = _even(to_uint8(img, f"frames[{k}]"))
-            if f.ndim != 3:
-                raise ExportError(f"frames[{k}] must have shape (H, W, 3), got {f.shape}")
+    with fileio.atomic_path(path) as partial:
+        n = 0
+        size: tuple[int, int] | None = None
+        with av.open(str(partial), "w", format="mp4", options={"movflags": "+faststart"}) as box:
+            stream = None
+            for k, img in enumerate(frames):
+                f = _even(to_uint8(img, f"frames[{k}]"))
+                if f.ndim != 3:
+                    raise ExportError(f"frames[{k}] must have shape (H, W, 3), got {f.shape}")
+                if stream is None:
+                    stream = box.add_stream("libx264", rate=rate)
+                    stream.height, stream.width = f.shape[:2]
+                    stream.pix_fmt = "yuv420p"
+                    stream.options = {"crf": str(crf), "preset": "medium"}
+                    size = f.shape[:2]
+                elif f.shape[:2] != size:
+                    raise ExportError(f"frames[{k}] is {f.shape[:2]}, earlier frames are {size}")
+                vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")
+                for packet in stream.encode(vf):
+                    box.mux(packet)
+                n += 1
             if stream is None:
-                stream = box.add_stream("libx264", rate=rate)
-                stream.height, stream.width = f.shape[:2]
-                stream.pix_fmt = "yuv420p"
-                stream.options = {"crf": str(crf), "preset": "medium"}
-                size = f.shape[:2]
-            elif f.shape[:2] != size:
-                raise ExportError(f"frames[{k}] is {f.shape[:2]}, earlier frames are {size}")
-            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")
-            for packet in stream.encode(vf):
+                raise ExportError("frames must hold at least one image")
+            for packet in stream.encode():
                 box.mux(packet)
-            n += 1
-        if stream is None:
-            raise ExportError("frames must hold at least one image")
-        for packet in stream.encode():
-            box.mux(packet)
-    os.replace(partial, path)
     log.info("wrote %s: %d frames at %s fps", path, n, fps)
     return path
 
@@ -157,11 +156,7 @@ def write_png(image: np.ndarray, path: str | Path) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise ExportError(f"path must end in .png, got {path}")
-    data = png_bytes(image)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    fileio.atomic_write_bytes(path, png_bytes(image))
     return path
 
 

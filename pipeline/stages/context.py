@@ -12,8 +12,6 @@ different configuration is ignored rather than resumed.
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -22,6 +20,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
+
+from pipeline import fileio
 
 log = logging.getLogger(__name__)
 
@@ -257,29 +257,14 @@ def preview_png(rgb: torch.Tensor, max_side: int = 128) -> bytes:
     return data.tobytes() if ok else b""
 
 
-def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
-    """``write(fh)`` into a temporary file in ``path``'s folder, fsync, ``os.replace``."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def atomic_write_bytes(data: bytes, path: Path) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder."""
-    _atomic_write(path, lambda fh: fh.write(data))
+    """Write ``data`` to ``path`` atomically (``pipeline.fileio``)."""
+    fileio.atomic_write_bytes(path, data)
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
-    """``torch.save`` through a temporary file in the same folder and ``os.replace``."""
-    _atomic_write(path, lambda fh: torch.save(obj, fh))
+    """``torch.save`` to ``path`` atomically (``pipeline.fileio``)."""
+    fileio.atomic_write(path, lambda fh: torch.save(obj, fh))
 
 
 def rng_state(np_rng: np.random.Generator, torch_gen: torch.Generator | None = None) -> dict:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import fileio
 from pipeline.synthetic.errors import SyntheticError
 
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
@@ -29,10 +30,7 @@ X264_OPTIONS = {"crf": "18", "preset": "medium", "g": "48", "sc_threshold": "0"}
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    fileio.atomic_write_bytes(path, data)
 
 
 def to_uint8(img: np.ndarray) -> np.ndarray:
@@ -81,47 +79,45 @@ def write_mp4(path: str | os.PathLike, frames_rgb: Iterable[np.ndarray], fps: fl
         raise SyntheticError(f"fps must be a positive number, got {fps!r}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    rate = Fraction(fps).limit_denominator(1001)
-    n = 0
-    container = av.open(
-        str(tmp),
-        mode="w",
-        format="mp4",
-        container_options={"fflags": "+bitexact"},
-    )
-    try:
-        stream = None
-        for frame in frames_rgb:
-            img = to_uint8(frame)
-            if img.ndim != 3 or img.shape[2] != 3:
-                raise SyntheticError(f"video frames must be [H, W, 3], got {img.shape}")
-            h, w = img.shape[:2]
+    with fileio.atomic_path(path) as tmp:
+        rate = Fraction(fps).limit_denominator(1001)
+        n = 0
+        container = av.open(
+            str(tmp),
+            mode="w",
+            format="mp4",
+            container_options={"fflags": "+bitexact"},
+        )
+        try:
+            stream = None
+            for frame in frames_rgb:
+                img = to_uint8(frame)
+                if img.ndim != 3 or img.shape[2] != 3:
+                    raise SyntheticError(f"video frames must be [H, W, 3], got {img.shape}")
+                h, w = img.shape[:2]
+                if stream is None:
+                    if h % 2 or w % 2:
+                        raise SyntheticError(f"H.264 yuv420p needs even width/height, got {w}x{h}")
+                    stream = container.add_stream("libx264", rate=rate)
+                    stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+                    stream.codec_context.thread_count = 1
+                    stream.codec_context.flags |= int(av.codec.context.Flags.bitexact)
+                    stream.options = dict(X264_OPTIONS)
+                elif (h, w) != (stream.height, stream.width):
+                    raise SyntheticError(
+                        f"video frame {n} is {w}x{h}, expected {stream.width}x{stream.height}"
+                    )
+                vf = av.VideoFrame.from_ndarray(img, format="rgb24")
+                vf.pts = n
+                for packet in stream.encode(vf):
+                    container.mux(packet)
+                n += 1
             if stream is None:
-                if h % 2 or w % 2:
-                    raise SyntheticError(f"H.264 yuv420p needs even width/height, got {w}x{h}")
-                stream = container.add_stream("libx264", rate=rate)
-                stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
-                stream.codec_context.thread_count = 1
-                stream.codec_context.flags |= int(av.codec.context.Flags.bitexact)
-                stream.options = dict(X264_OPTIONS)
-            elif (h, w) != (stream.height, stream.width):
-                raise SyntheticError(
-                    f"video frame {n} is {w}x{h}, expected {stream.width}x{stream.height}"
-                )
-            vf = av.VideoFrame.from_ndarray(img, format="rgb24")
-            vf.pts = n
-            for packet in stream.encode(vf):
+                raise SyntheticError("write_mp4 got no frames")
+            for packet in stream.encode(None):
                 container.mux(packet)
-            n += 1
-        if stream is None:
-            raise SyntheticError("write_mp4 got no frames")
-        for packet in stream.encode(None):
-            container.mux(packet)
-    except BaseException:
+        except BaseException:
+            container.close()
+            raise
         container.close()
-        tmp.unlink(missing_ok=True)
-        raise
-    container.close()
-    os.replace(tmp, path)
     return n

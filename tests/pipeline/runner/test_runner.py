@@ -164,7 +164,7 @@ def test_interrupt_checkpoints_and_resume_matches_a_straight_run(toy, tmp_path):
     assert e.value.step == 7 and e.value.stage == "preprocess"
     assert (job / "preprocess" / "checkpoint.pt").exists()
     assert read_manifest(job / "preprocess") is None  # not done: no manifest
-    assert not list((job / "preprocess").glob(".*.tmp"))  # atomic writes leave no tmp
+    assert not list((job / "preprocess").glob("*.partial*"))  # atomic writes leave no partial
     sink = CollectingSink()
     run_pipeline(src, job, _cfg(), until="preprocess", sink=sink)
     assert sink.started == [("preprocess", 7)]

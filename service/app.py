@@ -32,7 +32,19 @@ from service.store import JobStore
 
 log = logging.getLogger(__name__)
 DASHBOARD_DIR = Path(__file__).parent / "dashboard"
-VERSION = "0.1.0"
+
+
+def _package_version() -> str:
+    """The installed dm4d distribution's version (pyproject), not a second copy of it."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("dm4d")
+    except PackageNotFoundError:  # running from a source tree that is not installed
+        return "0+unknown"
+
+
+VERSION = _package_version()
 
 
 class _MetricsMiddleware:

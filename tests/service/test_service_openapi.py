@@ -173,3 +173,11 @@ def test_error_codes_are_unique_and_documented() -> None:
     doc = (Path(__file__).parents[2] / "docs" / "service.md").read_text()
     for v in values:
         assert f"`{v}`" in doc, f"docs/service.md does not document {v}"
+
+
+def test_the_api_reports_the_package_version() -> None:
+    from importlib.metadata import version
+
+    from service.app import VERSION
+
+    assert VERSION == version("dm4d")  # from pyproject, not a copy in the service

@@ -473,7 +473,8 @@ async def retry_job(rec: OwnedJob, st: State) -> JobPublic:
     if ok is None:
         raise ApiError(ErrorCode.job_not_retryable, "the job changed state; try again")
     fresh = await st.store.get(rec.id)
-    assert fresh is not None
+    if fresh is None:  # deleted between the transition and now: no 500 from an assert
+        raise ApiError(ErrorCode.job_not_found, f"no job {rec.id!r}", {"job_id": rec.id})
     await _enqueue(st, fresh)
     return await _public(st, (await st.store.get(rec.id)) or fresh)
 

@@ -35,6 +35,7 @@ import numpy as np
 from scipy import ndimage
 
 from pipeline.stages import masks as masks_mod
+from pipeline.stages.pixels import as_float_rgb, disk
 
 FLOW_SHORT_SIDE = 256
 # Measured (``bench/masks.py --motion``; 16 frames; px at short side 256): composites of
@@ -96,13 +97,6 @@ def _check_frames(frames: Sequence[np.ndarray], min_frames: int, what: str) -> l
         elif f.shape[:2] != shape:
             raise ValueError(f"frame {i} is {f.shape[:2]}, frame 0 is {shape}: sizes must match")
     return frames
-
-
-def _float_rgb(f: np.ndarray) -> np.ndarray:
-    rgb = f[..., :3]
-    if rgb.dtype == np.uint8:
-        return rgb.astype(np.float32) / 255.0
-    return np.clip(rgb.astype(np.float32), 0.0, 1.0)
 
 
 def _small_gray(f: np.ndarray, short: int) -> np.ndarray:
@@ -174,7 +168,7 @@ def temporal_background(
     that, half of them) remain after it, only those count, elsewhere all do.
     """
     frames = _check_frames(frames, 3, "a temporal median")
-    stack = np.stack([_float_rgb(f) for f in frames])  # [T, H, W, 3]
+    stack = np.stack([as_float_rgb(f) for f in frames])  # [T, H, W, 3]
     t = stack.shape[0]
     if exclude is not None:
         ex = np.stack([np.asarray(e, bool) for e in exclude]) if len(exclude) else None
@@ -199,7 +193,7 @@ def difference_score(
     frame: np.ndarray, bg: np.ndarray, noise: np.ndarray, dist_floor: float = DIST_FLOOR
 ) -> np.ndarray:
     """RGB distance to the background over ``max(sqrt(3) noise, dist_floor)``, [H, W]."""
-    d = np.linalg.norm(_float_rgb(frame) - bg, axis=-1)
+    d = np.linalg.norm(as_float_rgb(frame) - bg, axis=-1)
     return d / np.maximum(np.sqrt(3.0) * noise, float(dist_floor))
 
 
@@ -226,11 +220,6 @@ def pixel_background_alpha(
     close to the background to tell, the hard mask stays (``masks.background_alpha`` with a
     per-pixel background)."""
     return masks_mod.background_alpha(img, mask, bg, band=band)
-
-
-def _disk(r: int) -> np.ndarray:
-    y, x = np.mgrid[-r : r + 1, -r : r + 1]
-    return x * x + y * y <= r * r + r
 
 
 def _frame_masks(frames, bg, noise, low, high, floor, radius) -> list[np.ndarray]:
@@ -279,7 +268,7 @@ def background_model_masks(
         bg, noise = temporal_background(frames)
         if passes == 2:
             first = _frame_masks(frames, bg, noise, low, high, floor, radius)
-            grown = [ndimage.binary_dilation(m, _disk(2)) for m in first]
+            grown = [ndimage.binary_dilation(m, disk(2)) for m in first]
             bg, noise = temporal_background(frames, exclude=grown)
     else:
         bg = np.asarray(bg, np.float32)

@@ -20,24 +20,14 @@ import numpy as np
 from scipy import ndimage
 
 from pipeline.stages.matting import MattingModel as MattingModel  # re-export
+from pipeline.stages.pixels import as_float_rgb, check_rgb, disk
 
 log = logging.getLogger(__name__)
 
 
-def _check_rgb(name: str, img: np.ndarray) -> None:
-    if not isinstance(img, np.ndarray) or img.ndim != 3 or img.shape[2] not in (3, 4):
-        shape = getattr(img, "shape", type(img).__name__)
-        raise ValueError(f"{name} must be an [H, W, 3|4] array, got {shape}")
-
-
-def _as_float_rgb(img: np.ndarray) -> np.ndarray:
-    rgb = img[..., :3]
-    return rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float32)
-
-
 def alpha_mask(img: np.ndarray) -> np.ndarray:
     """Alpha channel of an RGBA frame as float32 [H, W] in [0, 1]."""
-    _check_rgb("img", img)
+    check_rgb("img", img)
     if img.shape[2] != 4:
         raise ValueError(f"img must have an alpha channel (4 channels), got {img.shape}")
     a = img[..., 3]
@@ -54,8 +44,8 @@ def border_band(h: int, w: int, width: int) -> np.ndarray:
 
 def estimate_background(img: np.ndarray, band_frac: float = 0.02) -> tuple[np.ndarray, float]:
     """(background RGB [3] in [0, 1], border noise level) from the border band's median."""
-    _check_rgb("img", img)
-    rgb = _as_float_rgb(img)
+    check_rgb("img", img)
+    rgb = as_float_rgb(img)
     h, w = rgb.shape[:2]
     band = border_band(h, w, max(2, int(round(band_frac * min(h, w)))))
     pix = rgb[band]
@@ -90,7 +80,7 @@ def clean_mask(raw: np.ndarray, radius: int) -> np.ndarray:
     m = raw.astype(bool)
     if radius > 0:
         # Edge padding: an object cut by the frame keeps touching the border.
-        st = _disk(radius)
+        st = disk(radius)
         pad = 2 * radius + 1
         mp = np.pad(m, pad, mode="edge")
         mp = ndimage.binary_opening(mp, structure=st)
@@ -102,11 +92,6 @@ def clean_mask(raw: np.ndarray, radius: int) -> np.ndarray:
     return fill_small_holes(m)
 
 
-def _disk(r: int) -> np.ndarray:
-    y, x = np.mgrid[-r : r + 1, -r : r + 1]
-    return x * x + y * y <= r * r + r
-
-
 def background_mask(
     img: np.ndarray,
     *,
@@ -116,8 +101,8 @@ def background_mask(
     grabcut: bool = False,
 ) -> np.ndarray:
     """Boolean [H, W] foreground mask of an object on a uniform background."""
-    _check_rgb("img", img)
-    rgb = _as_float_rgb(img)
+    check_rgb("img", img)
+    rgb = as_float_rgb(img)
     if background is None or noise is None:
         bg, nz = estimate_background(img)
         background = bg if background is None else background
@@ -143,20 +128,20 @@ def background_alpha(
     background colour to tell them apart the hard mask stays too. This recovers
     anti-aliased edges and removes the fringe of video chroma bleeding.
     """
-    _check_rgb("img", img)
+    check_rgb("img", img)
     hard = np.asarray(mask, dtype=bool)
     if hard.shape != img.shape[:2]:
         raise ValueError(f"mask shape {hard.shape} does not match img {img.shape[:2]}")
-    rgb = _as_float_rgb(img)
+    rgb = as_float_rgb(img)
     bg = np.asarray(background, dtype=np.float32)  # [3], or per pixel [H, W, 3]
     if bg.shape not in ((3,), (*hard.shape, 3)):
         raise ValueError(f"background must be [3] or [H, W, 3], got {bg.shape}")
-    core = ndimage.binary_erosion(hard, _disk(2), border_value=1)
+    core = ndimage.binary_erosion(hard, disk(2), border_value=1)
     if not core.any():  # a very thin object: a 1 px erosion, or nothing to key against
-        core = ndimage.binary_erosion(hard, _disk(1), border_value=1)
+        core = ndimage.binary_erosion(hard, disk(1), border_value=1)
         if not core.any():
             return hard.astype(np.float32)
-    zone = ndimage.binary_dilation(hard, _disk(band)) & ~core
+    zone = ndimage.binary_dilation(hard, disk(band)) & ~core
     _, (iy, ix) = ndimage.distance_transform_edt(~core, return_indices=True)
     d = rgb[iy, ix] - bg
     n2 = np.einsum("ijk,ijk->ij", d, d)
@@ -175,8 +160,8 @@ def grabcut_refine(img: np.ndarray, mask: np.ndarray, iters: int = 4) -> np.ndar
     small = cv2.resize(img[..., :3], (max(1, round(w * s)), max(1, round(h * s))))
     msmall = cv2.resize(mask.astype(np.uint8), small.shape[1::-1], interpolation=0) > 0
     r = max(1, int(round(0.015 * min(small.shape[:2]))))
-    sure_fg = ndimage.binary_erosion(msmall, _disk(r))
-    maybe = ndimage.binary_dilation(msmall, _disk(r))
+    sure_fg = ndimage.binary_erosion(msmall, disk(r))
+    maybe = ndimage.binary_dilation(msmall, disk(r))
     gc = np.full(msmall.shape, cv2.GC_BGD, np.uint8)
     gc[maybe] = cv2.GC_PR_BGD
     gc[msmall] = cv2.GC_PR_FGD

@@ -31,6 +31,7 @@ from typing import Any, Literal
 import numpy as np
 
 from pipeline.stages.errors import MattingUnavailable
+from pipeline.stages.pixels import as_float_rgb, check_rgb
 
 log = logging.getLogger(__name__)
 
@@ -212,19 +213,6 @@ _ORT_DTYPES: dict[str, Any] = {
 }
 
 
-def _check_rgb(name: str, img: Any) -> None:
-    if not isinstance(img, np.ndarray) or img.ndim != 3 or img.shape[2] not in (3, 4):
-        shape = getattr(img, "shape", type(img).__name__)
-        raise ValueError(f"{name} must be an [H, W, 3|4] array, got {shape}")
-    if img.dtype != np.uint8 and not np.issubdtype(img.dtype, np.floating):
-        raise ValueError(f"{name} must be uint8 or float in [0, 1], got {img.dtype}")
-
-
-def _as_float_rgb(img: np.ndarray) -> np.ndarray:
-    rgb = img[..., :3]
-    return rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float32)
-
-
 class MattingModel:
     """A local matting model: torch.export (.pt2), TorchScript (.pt/.pth/.ts) or ONNX.
 
@@ -388,7 +376,7 @@ class MattingModel:
         at its frame's own size; frames that map to the same model input size are stacked,
         ``batch`` per model call."""
         for i, f in enumerate(frames):
-            _check_rgb(f"frames[{i}]", f)
+            check_rgb(f"frames[{i}]", f)
         groups: dict[tuple[int, int], list[int]] = {}
         for i, f in enumerate(frames):
             groups.setdefault(self.spec.target_size(*f.shape[:2]), []).append(i)
@@ -419,7 +407,7 @@ class MattingModel:
         import cv2
 
         sp = self.spec
-        rgb = _as_float_rgb(frame)
+        rgb = as_float_rgb(frame)
         h, w = rgb.shape[:2]
         th, tw = size
         if (th, tw) != (h, w):

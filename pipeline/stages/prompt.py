@@ -8,11 +8,15 @@ sampled frames:
    with a forward-backward check, warps the previous mask into the new frame;
 2. a trimap from the warped mask (sure foreground = warped and eroded where the flow is
    consistent, sure background = far outside it, a band in between that GrabCut decides)
-   drives a per-frame GrabCut, whose colour models come from this frame's trimap, so a
-   moving background is re-learned;
+   drives a per-frame GrabCut whose background colour model is learned on this frame (a
+   moving background is re-learned) while the object's stays the prompt frame's;
 3. a **consistency check** stops drift: a refinement that disagrees with the warped mask
    (IoU below ``min_iou``) or changes the area by more than ``max_area_change`` is not
-   taken; the warped mask is kept, and the frame is reported as ``held``.
+   taken and the frame is reported as ``held``; the previous mask moved rigidly by its
+   median flow is refined instead (or kept as it is).
+
+With a clearly still camera the temporal background model (``bgmodel``) adds evidence:
+sure object pixels, and certain background where the object moved off.
 
 Everything runs at a working scale (long side ``max_side`` px) and the masks are resized
 back. Coordinates are source pixels, ``x`` right and ``y`` down; a box is
@@ -31,7 +35,8 @@ from scipy import ndimage
 from pipeline.stages import bgmodel
 from pipeline.stages.errors import NoForeground, PromptOutsideFrame
 from pipeline.stages.masks import largest_component
-from pipeline.tracking.flow import dense_flow
+from pipeline.stages.pixels import disk
+from pipeline.tracking.flow import dense_flow, to_uint8
 
 log = logging.getLogger(__name__)
 
@@ -85,18 +90,6 @@ def check_prompt(prompt: Prompt, width: int, height: int, n_frames: int | None =
         )
 
 
-def _disk(r: int) -> np.ndarray:
-    y, x = np.mgrid[-r : r + 1, -r : r + 1]
-    return x * x + y * y <= r * r + r
-
-
-def _to_u8(img: np.ndarray) -> np.ndarray:
-    rgb = img[..., :3]
-    if rgb.dtype == np.uint8:
-        return np.ascontiguousarray(rgb)
-    return np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
-
-
 def _grabcut(rgb_u8: np.ndarray, gc: np.ndarray, rect: Box | None, iters: int) -> np.ndarray | None:
     import cv2
 
@@ -120,7 +113,7 @@ def _grabcut(rgb_u8: np.ndarray, gc: np.ndarray, rect: Box | None, iters: int) -
 
 def _stamp(gc: np.ndarray, pts: Sequence[Point], value: int, r: int, scale: float) -> None:
     h, w = gc.shape
-    d = _disk(r)
+    d = disk(r)
     for x, y in pts:
         cx, cy = int(round(x * scale)), int(round(y * scale))
         ys, xs = np.nonzero(d)
@@ -153,8 +146,8 @@ def motion_seeds(
     gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
     pts = np.stack([gx, gy], -1)
     out_sel = ~inside & ok
-    out_sel[::1, :] &= ((np.arange(w) % 3) == 0)[None, :]
-    out_sel &= ((np.arange(h) % 3) == 0)[:, None]
+    out_sel[:, np.arange(w) % 3 != 0] = False  # every third pixel is plenty for RANSAC
+    out_sel[np.arange(h) % 3 != 0, :] = False
     src = pts[out_sel]
     if len(src) < 20:
         return np.zeros((h, w), bool)
@@ -172,7 +165,7 @@ def motion_seeds(
     moving = np.linalg.norm(f_kn, axis=-1) > still_thr
     seeds = inside & ok & (resid > thr) & moving
     # DIS spreads motion a few px onto the still background next to the object: erode
-    seeds = ndimage.binary_erosion(ndimage.binary_opening(seeds, _disk(1)), _disk(3))
+    seeds = ndimage.binary_erosion(ndimage.binary_opening(seeds, disk(1)), disk(3))
     return seeds
 
 
@@ -190,7 +183,6 @@ def key_mask(
     h, w = rgb_u8.shape[:2]
     r = max(1, int(round(0.01 * min(h, w))))
     gc = np.full((h, w), cv2.GC_BGD, np.uint8)
-    rect = None
     if prompt.box is not None:
         x0, y0, x1, y1 = prompt.box
         rect = (
@@ -208,7 +200,7 @@ def key_mask(
             min(w, int(np.ceil(pts[:, 0].max() + pad)) + 1),
             min(h, int(np.ceil(pts[:, 1].max() + pad)) + 1),
         )
-    if seeds is not None and rect is not None:
+    if seeds is not None:
         x0, y0, x1, y1 = rect
         inbox = np.zeros_like(seeds)
         inbox[y0:y1, x0:x1] = True
@@ -219,16 +211,17 @@ def key_mask(
         tmp = np.zeros((h, w), np.uint8)
         _stamp(tmp, prompt.bg_points, 1, r, scale)
         bg_pts = tmp > 0
-    if rect is not None and ((gc == cv2.GC_FGD).any() or bg_pts.any()):
+    init_rect: Box | None = rect
+    if (gc == cv2.GC_FGD).any() or bg_pts.any():
         # Rect initialisation overwrites the mask, so with points: build the rect labels
         # by hand and initialise from the mask instead.
         x0, y0, x1, y1 = rect
         lab = np.full((h, w), cv2.GC_BGD, np.uint8)
         lab[y0:y1, x0:x1] = cv2.GC_PR_FGD
         lab[gc == cv2.GC_FGD] = cv2.GC_FGD
-        gc, rect = lab, None
+        gc, init_rect = lab, None
     gc[bg_pts] = cv2.GC_BGD
-    m = _grabcut(rgb_u8, gc, rect, iters)
+    m = _grabcut(rgb_u8, gc, init_rect, iters)
     if m is None or not m.any():
         raise NoForeground(
             "GrabCut found no object inside the prompt box; draw the box tightly around the "
@@ -244,7 +237,7 @@ def _clean(m: np.ndarray, prompt: Prompt | None = None, scale: float = 1.0) -> n
     """Open, then keep the components of at least 10 % of the largest one. No closing and
     no hole filling: a gap that closes for a frame (two legs crossing) must open again."""
     radius = max(1, int(round(0.006 * min(m.shape))))
-    out = ndimage.binary_opening(m, _disk(radius))
+    out = ndimage.binary_opening(m, disk(radius))
     lab, n = ndimage.label(out)
     if n > 1:
         sizes = ndimage.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
@@ -312,8 +305,8 @@ def refine_frame(
     hard = warped > 0.5
     if not hard.any():
         return None
-    sure_fg = ndimage.binary_erosion(hard, _disk(band)) & consistent & (warped > 0.9)
-    near = ndimage.binary_dilation(hard, _disk(2 * band))
+    sure_fg = ndimage.binary_erosion(hard, disk(band)) & consistent & (warped > 0.9)
+    near = ndimage.binary_dilation(hard, disk(2 * band))
     gc = np.full(hard.shape, cv2.GC_BGD, np.uint8)
     gc[near] = cv2.GC_PR_BGD
     # Warped-in pixels whose flow fails the forward-backward check are mostly disoccluded
@@ -394,7 +387,7 @@ def _with_evidence(mask: np.ndarray, evidence: np.ndarray) -> np.ndarray:
     that overlap the mask dilated by 2 px; unconnected changes elsewhere stay out)."""
     if not mask.any():
         return mask
-    near = ndimage.binary_dilation(mask, _disk(2))
+    near = ndimage.binary_dilation(mask, disk(2))
     lab, n = ndimage.label(evidence)
     if n == 0:
         return mask
@@ -472,7 +465,9 @@ def propagate_prompt(
     s = min(1.0, max_side / max(h, w))
     size = (max(1, round(w * s)), max(1, round(h * s)))
     small = [
-        cv2.resize(_to_u8(f), size, interpolation=cv2.INTER_AREA) if s < 1 else _to_u8(f)
+        cv2.resize(to_uint8(f[..., :3]), size, interpolation=cv2.INTER_AREA)
+        if s < 1
+        else to_uint8(f[..., :3])
         for f in frames
     ]
     k = prompt.frame
@@ -484,7 +479,7 @@ def propagate_prompt(
         seeds = motion_seeds(small[k], small[k + 1 if k + 1 < len(frames) else k - 1], rect)
     evidence = still_evidence(small, still_px) if background else None
     if evidence is not None:
-        sure = [ndimage.binary_erosion(e, _disk(2)) for e in evidence]
+        sure = [ndimage.binary_erosion(e, disk(2)) for e in evidence]
         seeds = sure[k] if seeds is None else seeds | sure[k]
     masks[k] = key_mask(small[k], prompt, s, seeds=seeds)
     if evidence is not None:
@@ -506,7 +501,7 @@ def propagate_prompt(
             area = max(int(prev.sum()), 1)
             band = max(2, int(round(0.04 * np.sqrt(area))))
             extra = sure[t] if evidence is not None else None
-            not_obj = None if evidence is None else ~ndimage.binary_dilation(evidence[t], _disk(2))
+            not_obj = None if evidence is None else ~ndimage.binary_dilation(evidence[t], disk(2))
             refined = refine_frame(
                 small[t], warped, consistent, band, fg_model=fg_model, extra_fg=extra,
                 extra_bg=not_obj,
@@ -543,5 +538,5 @@ def propagate_prompt(
             a = (a > 0.5).astype(np.float32)
         out.append(a)
     if held:
-        log.info("prompt propagation kept the warped mask on frames %s", sorted(held))
+        log.info("prompt propagation rejected the refinement on frames %s", sorted(held))
     return PromptResult(out, sorted(held), ious)

@@ -166,6 +166,7 @@ def grabcut_refine(img: np.ndarray, mask: np.ndarray, iters: int = 4) -> np.ndar
     gc[maybe] = cv2.GC_PR_BGD
     gc[msmall] = cv2.GC_PR_FGD
     gc[sure_fg] = cv2.GC_FGD
+    cv2.setRNGSeed(0)  # GrabCut's k-means uses OpenCV's global RNG: keep masks reproducible
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     bgr = np.ascontiguousarray(small[..., ::-1])
     if bgr.dtype != np.uint8:

@@ -93,6 +93,7 @@ def check_prompt(prompt: Prompt, width: int, height: int, n_frames: int | None =
 def _grabcut(rgb_u8: np.ndarray, gc: np.ndarray, rect: Box | None, iters: int) -> np.ndarray | None:
     import cv2
 
+    cv2.setRNGSeed(0)  # GrabCut's k-means draws from OpenCV's global RNG: same input, same mask
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     bgr = np.ascontiguousarray(rgb_u8[..., ::-1])
     try:
@@ -331,6 +332,7 @@ def colour_model(rgb_u8: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
     """GrabCut's foreground colour model (GMM parameters [1, 65]) of ``mask`` on a frame."""
     import cv2
 
+    cv2.setRNGSeed(0)
     gc = np.where(mask, cv2.GC_FGD, cv2.GC_BGD).astype(np.uint8)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     try:
@@ -350,6 +352,7 @@ def _grabcut_anchored(
     object model background colours (the drift loop of plain per-frame GrabCut)."""
     import cv2
 
+    cv2.setRNGSeed(0)
     bgr = np.ascontiguousarray(rgb_u8[..., ::-1])
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     try:

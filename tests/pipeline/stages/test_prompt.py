@@ -133,3 +133,13 @@ def test_the_stage_writes_a_mask_preview_and_records_the_method(tmp_path, si):
     assert res.record.mask_method == "background"
     assert "border is one colour" in res.record.mask_reason
     assert res.record.mask_details["border_noise"] <= preprocess.UNIFORM_NOISE_MAX
+
+
+def test_masks_do_not_depend_on_earlier_grabcut_calls():
+    """GrabCut's k-means draws from OpenCV's global RNG; the prompt seeds it per call."""
+    clip = composite_clip("bend", "carphone_pristine", n_frames=4, moving_background=True)
+    other = composite_clip("limb", "bikes", n_frames=4, moving_background=True)
+    first = propagate_prompt(clip.frames, Prompt(box=clip.box0)).alphas
+    propagate_prompt(other.frames, Prompt(box=other.box0))
+    again = propagate_prompt(clip.frames, Prompt(box=clip.box0)).alphas
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))

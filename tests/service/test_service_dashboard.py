@@ -106,6 +106,8 @@ def test_dashboard_draws_a_prompt_box_on_the_first_frame(
         page.mouse.up()
         box = [int(v) for v in page.input_value("#box").split(",")]
         assert all(abs(a - b) <= 1 for a, b in zip(box, [10, 8, 50, 40], strict=True)), box
+        page.fill("#refine_steps", "3")  # a short job: the box is what is tested here
+        page.fill("#dynamic_steps", "20")
         page.click("#submit")
         row = page.locator("#jobs tbody tr").first
         sync_api.expect(row.locator(".state")).to_have_text("succeeded", timeout=30_000)

@@ -357,6 +357,14 @@ class DynamicConfig(_Section):
         "mesh's edge lengths (0 = off, paper preset 0); pushes foreshortening towards "
         "turning, not shrinking",
     )
+    rigidity_robust: float = Field(
+        0.0,
+        ge=0,
+        le=10,
+        description="robust scale of the ARAP and strain terms, as a relative edge change "
+        "(0 = quadratic): above it an edge's cost grows logarithmically, so a hinge or a gap "
+        "the static mesh closed can stretch a few edges while a squeeze of many stays costly",
+    )
     normal_consistency: bool = Field(True, description="use normal consistency (ablation)")
     w_normal: float = Field(10.0, ge=0, description="normal-consistency weight (paper 10)")
     normal_edge_ref: float = Field(

@@ -76,10 +76,26 @@ def _check(w: ArapWeights, verts: Tensor, rotations: Tensor) -> None:
         raise LossError(f"rotations must have shape {(*verts.shape, 3)}, got {got}")
 
 
+def cauchy(sq: Tensor, scale: float) -> Tensor:
+    """Robust (Cauchy / Lorentzian) cost of squared residuals: c² log(1 + sq / c²). Equal to
+    ``sq`` to first order below the scale c, growing only logarithmically above it, so a
+    few edges may stretch a lot (a hinge, a gap the rest mesh closed) more cheaply than many
+    edges a little (a squeezed part). ``scale`` <= 0 returns ``sq`` (quadratic)."""
+    if scale <= 0:
+        return sq
+    c2 = scale * scale
+    return c2 * torch.log1p(sq / c2)
+
+
 def arap_energy(
-    weights: ArapWeights, verts: Float[Tensor, "*T V 3"], rotations: Float[Tensor, "*T V 3 3"]
+    weights: ArapWeights,
+    verts: Float[Tensor, "*T V 3"],
+    rotations: Float[Tensor, "*T V 3 3"],
+    robust: float = 0.0,
 ) -> Float[Tensor, "*T"]:
-    """Normalised ARAP energy per frame (sparse, per edge)."""
+    """Normalised ARAP energy per frame (sparse, per edge). ``robust`` > 0 passes each
+    edge's residual, relative to its rest length, through :func:`cauchy` with that scale
+    (the energy is unchanged to first order for residuals well below it)."""
     _check(weights, verts, rotations)
     w = weights.to(verts.device, verts.dtype)
     i, j = w.edges[:, 0], w.edges[:, 1]
@@ -88,6 +104,9 @@ def arap_energy(
     ri = d_new - (rotations[..., i, :, :] * e).sum(-1)
     rj = d_new - (rotations[..., j, :, :] * e).sum(-1)  # -((ṽ_j - ṽ_i) - R_j (v_j - v_i))
     per_edge = (ri * ri).sum(-1) + (rj * rj).sum(-1)
+    if robust > 0:
+        rest_sq = 2.0 * (w.rest_edges * w.rest_edges).sum(-1).clamp_min(1e-18)
+        per_edge = rest_sq * cauchy(per_edge / rest_sq, robust)
     return (w.weights * per_edge).sum(-1) / w.normaliser
 
 

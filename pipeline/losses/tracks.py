@@ -27,6 +27,7 @@ import torch
 from jaxtyping import Bool, Float, Int
 from torch import Tensor
 
+from pipeline.losses.arap import cauchy
 from pipeline.losses.errors import LossError
 
 
@@ -87,10 +88,14 @@ def track_loss(
 
 
 def edge_strain(
-    verts: Float[Tensor, "F V 3"], edges: Int[Tensor, "E 2"], rest_len: Float[Tensor, " E"]
+    verts: Float[Tensor, "F V 3"],
+    edges: Int[Tensor, "E 2"],
+    rest_len: Float[Tensor, " E"],
+    robust: float = 0.0,
 ) -> Tensor:
-    """Mean squared relative change of edge lengths over frames and edges (see module)."""
+    """Mean squared relative change of edge lengths over frames and edges (see module);
+    ``robust`` > 0 passes each squared strain through ``arap.cauchy`` with that scale."""
     e = verts[:, edges[:, 0]] - verts[:, edges[:, 1]]
     length = torch.sqrt((e * e).sum(-1) + 1e-18)
     rel = (length - rest_len[None]) / rest_len.clamp_min(1e-12)[None]
-    return (rel * rel).mean()
+    return cauchy(rel * rel, robust).mean()

@@ -415,7 +415,9 @@ class _Objective:
         total = cfg.w_ref * terms["ref"] + cfg.w_mask * terms["mask"]
         arap = rest.arap_at(rest_v)
         if arap is not None:
-            terms["arap"] = arap_energy(arap, sk.verts, sk.rotation_matrices()).mean()
+            terms["arap"] = arap_energy(
+                arap, sk.verts, sk.rotation_matrices(), cfg.rigidity_robust
+            ).mean()
             total = total + cfg.w_arap * terms["arap"]
         if cfg.normal_consistency and cfg.w_normal > 0:
             nc = [normal_consistency(sk.verts[j], rest.faces, rest.pairs) for j in range(len(idx))]
@@ -426,7 +428,7 @@ class _Objective:
             total = total + cfg.w_track * terms["track"]
         if cfg.w_strain > 0:
             rest_len = rest.rest_edge_lengths(rest_v)
-            terms["strain"] = edge_strain(sk.verts, rest.edges, rest_len)
+            terms["strain"] = edge_strain(sk.verts, rest.edges, rest_len, cfg.rigidity_robust)
             total = total + cfg.w_strain * terms["strain"]
         if cfg.w_depth > 0 or cfg.w_depth_mean > 0:
             dz = (sk.verts - rest_v) @ self.view_axis  # [F, V]

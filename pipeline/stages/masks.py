@@ -75,8 +75,14 @@ def fill_small_holes(m: np.ndarray, max_frac: float = 0.02) -> np.ndarray:
     return m | np.isin(lab, small)
 
 
-def clean_mask(raw: np.ndarray, radius: int) -> np.ndarray:
-    """Open, close, keep the largest component, fill small holes."""
+def clean_mask(raw: np.ndarray, radius: int, clear: np.ndarray | None = None) -> np.ndarray:
+    """Open, close, keep the largest component, fill small holes.
+
+    ``clear`` (optional, [H, W] bool) marks pixels that are certainly background (their
+    colour is the background's): the closing does not add them, so a narrow gap between two
+    parts (a split ring's tips 4 px apart, an arm beside a body) stays open instead of being
+    bridged, which would weld the parts in the static mesh. Enclosed small holes are still
+    filled (``fill_small_holes``)."""
     m = raw.astype(bool)
     if radius > 0:
         # Edge padding: an object cut by the frame keeps touching the border.
@@ -84,7 +90,10 @@ def clean_mask(raw: np.ndarray, radius: int) -> np.ndarray:
         pad = 2 * radius + 1
         mp = np.pad(m, pad, mode="edge")
         mp = ndimage.binary_opening(mp, structure=st)
+        opened = mp
         mp = ndimage.binary_closing(mp, structure=st)
+        if clear is not None:
+            mp = opened | (mp & ~np.pad(np.asarray(clear, bool), pad, mode="edge"))
         m = mp[pad:-pad, pad:-pad]
     if not m.any():
         return m
@@ -110,7 +119,7 @@ def background_mask(
     thr = max(float(threshold), 5.0 * float(noise))
     dist = np.linalg.norm(rgb - np.asarray(background, np.float32), axis=-1)
     radius = max(1, int(round(0.006 * min(rgb.shape[:2]))))
-    m = clean_mask(dist > thr, radius)
+    m = clean_mask(dist > thr, radius, clear=dist < 0.5 * thr)
     if grabcut and m.any():
         m = grabcut_refine(img, m)
     return m

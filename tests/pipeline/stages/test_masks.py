@@ -119,3 +119,27 @@ def test_soft_alpha_recovers_a_blended_edge():
     hard = a_true > 0.2
     soft = background_alpha(img, hard, bg)
     np.testing.assert_allclose(soft[5:-5], a_true[5:-5], atol=1e-5)
+
+
+def test_background_mask_keeps_a_narrow_gap_between_parts_open():
+    """A split ring whose tips are 4 px apart (the `touching` scene at 256 px): the
+    closing that cleans the mask used to bridge the gap, which welded the tips together in
+    the static mesh (a torus) and kept the arms from opening. Pixels of the background's
+    own colour are never added by the closing; a crack of blended (anti-aliased) pixels
+    still is."""
+    h = w = 256
+    yy, xx = np.mgrid[:h, :w] + 0.5
+    r = np.hypot(xx - 128, yy - 128)
+    ring = (r > 50) & (r < 78)
+    gap = ring & (np.abs(xx - 128) < 2) & (yy < 128)  # a 4 px cut at the top
+    obj = ring & ~gap
+    img = np.full((h, w, 3), 255, np.uint8)
+    img[obj] = (200, 40, 40)
+    m = background_mask(img)
+    assert not m[gap].any()  # the gap stays open
+    assert (m == obj).mean() > 0.995
+    # the same cut filled with a faint blend (colour distance 0.08, below the 0.1
+    # threshold but not the background's colour): closed by the clean-up as before
+    faint = img.copy()
+    faint[gap] = (255, 240, 240)
+    assert background_mask(faint)[gap].mean() > 0.8  # all but the ends of the cut

@@ -27,7 +27,11 @@ variant, and the printed table's columns:
   tied at frame 0 to its closest point on the ground-truth surface and g_t that surface
   point carried by the truth (``dynamic_eval.motion_fidelity``): 1 = the truth's motion,
   0 = no better than the unmoved rest mesh, < 0 worse; ``motion_err_hi`` /
-  ``motion_truth_hi`` its two means (ground-truth units);
+  ``motion_truth_hi`` its two means (ground-truth units); ``depth_gain`` / ``plane_gain``
+  (zgain / xygain): the least-squares fraction of the truth's displacement recovered along
+  the reference view axis / in the image plane over the same frames (1 = all, 0 = none,
+  < 0 the wrong way), ``depth_sign`` the fraction of clearly depth-moving vertex-frames whose
+  result moves the same way in depth (``dynamic_eval.MotionScore``);
 - ``seconds`` (dyn s): the dynamic stage's time from its manifest; ``cpu_s`` (cpu s) the
   process CPU time of its training loop (this machine is shared, so wall time is noisy);
   ``peak_mb`` (MB): peak resident memory (VmHWM) of the process that ran the dynamic stage;
@@ -187,6 +191,9 @@ def run_scene(scene: str, variants: list[str], work: Path, args: argparse.Namesp
             "motion_fidelity": round(score["motion_fidelity"], 4),
             "motion_err_hi": round(score["motion_err_hi"], 5),
             "motion_truth_hi": round(score["motion_truth_hi"], 5),
+            "depth_gain": round(score["motion_depth_gain"], 3),
+            "plane_gain": round(score["motion_plane_gain"], 3),
+            "depth_sign": round(score["motion_depth_sign_agreement"], 3),
             "seconds": round(manifest["seconds"], 1),
             "peak_mb": round(peak, 1),
             "cpu_s": round((m["cpu_seconds_per_step"] or 0) * steps, 1),
@@ -211,7 +218,7 @@ def run_scene(scene: str, variants: list[str], work: Path, args: argparse.Namesp
 
 HEADER = (
     f"{'scene':<9} {'variant':<10} {'PSNR':>6} {'IoU4':>6} {'CD_hi':>7} {'CD_rest':>7} "
-    f"{'ratio':>5} {'motion':>6} {'dyn s':>6} {'cpu s':>6} {'MB':>6}"
+    f"{'ratio':>5} {'motion':>6} {'zgain':>5} {'xygain':>6} {'dyn s':>6} {'cpu s':>6} {'MB':>6}"
 )
 
 
@@ -220,7 +227,9 @@ def _print_row(r: dict) -> None:
     print(
         f"{r['scene']:<9} {r['variant']:<10} {r['ref_psnr']:6.2f} {r['test_mask_iou']:6.3f} "
         f"{r['chamfer_learned_hi']:7.4f} {r['chamfer_static_hi']:7.4f} {ratio:5.2f} "
-        f"{r['motion_fidelity']:6.3f} {r['seconds']:6.0f} {r['cpu_s']:6.0f} {r['peak_mb']:6.0f}",
+        f"{r['motion_fidelity']:6.3f} {r.get('depth_gain', float('nan')):5.2f} "
+        f"{r.get('plane_gain', float('nan')):6.2f} {r['seconds']:6.0f} {r['cpu_s']:6.0f} "
+        f"{r['peak_mb']:6.0f}",
         flush=True,
     )
 

@@ -344,6 +344,15 @@ class MotionScore:
     err_hi: float  # mean ‖(r_t − r_0) − (g_t − g_0)‖ over the selected frames and vertices
     truth_hi: float  # mean ‖g_t − g_0‖ over the same
     tie_distance: float  # mean distance of r_0 to its tie on the frame-0 truth
+    # how much of the truth's displacement the result recovers, along the reference view
+    # axis (depth, world Z: the reference camera sits on +Z) and in the image plane (X, Y):
+    # the least-squares gain Σ d_r·d_g / Σ d_g² over the selected frames and vertices (1 =
+    # all of it, 0 = none, < 0 the opposite direction), and for depth the fraction of
+    # vertex-frames moving in depth by more than 10 % of the largest depth motion whose
+    # result moves the same way (the sign one view may not tell)
+    depth_gain: float = float("nan")
+    plane_gain: float = float("nan")
+    depth_sign_agreement: float = float("nan")
 
     def as_dict(self) -> dict:
         return {
@@ -353,7 +362,24 @@ class MotionScore:
             "motion_err_hi": self.err_hi,
             "motion_truth_hi": self.truth_hi,
             "motion_tie_distance": self.tie_distance,
+            "motion_depth_gain": self.depth_gain,
+            "motion_plane_gain": self.plane_gain,
+            "motion_depth_sign_agreement": self.depth_sign_agreement,
         }
+
+
+def _gain(dr: np.ndarray, dg: np.ndarray) -> float:
+    den = float((dg * dg).sum())
+    return float((dr * dg).sum()) / den if den > 0 else float("nan")
+
+
+def depth_and_plane_gains(dr: np.ndarray, dg: np.ndarray) -> tuple[float, float, float]:
+    """(depth gain, image-plane gain, depth sign agreement) of result displacements ``dr``
+    against the truth's ``dg`` ([..., 3] source-world vectors; see :class:`MotionScore`)."""
+    zr, zg = dr[..., 2].ravel(), dg[..., 2].ravel()
+    big = np.abs(zg) > 0.1 * np.abs(zg).max() if zg.size and np.abs(zg).max() > 0 else None
+    sign = float(np.mean(np.sign(zr[big]) == np.sign(zg[big]))) if big is not None else float("nan")
+    return _gain(zr, zg), _gain(dr[..., :2], dg[..., :2]), sign
 
 
 def motion_fidelity(
@@ -383,8 +409,18 @@ def motion_fidelity(
         raise EvaluationError("the ground truth does not move: motion fidelity is undefined")
     e_f, d_f = err[frames].mean(1), truth_disp[frames].mean(1)
     per = [1.0 - float(e) / float(d) if d > 0 else float("nan") for e, d in zip(e_f, d_f)]
+    dr, dg = (r - r[:1])[frames], (g - g[:1])[frames]
+    depth_gain, plane_gain, sign = depth_and_plane_gains(dr, dg)
     return MotionScore(
-        1.0 - e_hi / d_hi, per, frames.tolist(), e_hi, d_hi, float(tie.distance.mean())
+        1.0 - e_hi / d_hi,
+        per,
+        frames.tolist(),
+        e_hi,
+        d_hi,
+        float(tie.distance.mean()),
+        depth_gain,
+        plane_gain,
+        sign,
     )
 
 

@@ -245,3 +245,28 @@ def test_evaluate_maps_the_result_into_the_source_world():
     # without the inverse map the ties would be elsewhere: a different score
     unmapped = motion_fidelity(in_pipeline, g, faces).fidelity
     assert abs(unmapped - 0.5) > 0.05
+
+
+def test_depth_and_plane_gains_separate_the_view_axis():
+    """A square turning about the vertical axis (its motion mostly along the view axis Z):
+    the truth gives gains 1 and sign agreement 1; half the depth motion gives depth gain 0.5
+    with the plane gain still 1; the depth motion mirrored (the sign one view cannot see)
+    gives depth gain -1 and sign agreement 0."""
+    v, f = _grid(11, 0.3)
+    c, s = np.cos(np.linspace(0, 1.0, T)), np.sin(np.linspace(0, 1.0, T))
+    g = np.stack([np.stack([v[:, 0] * ci, v[:, 1], -v[:, 0] * si], 1) for ci, si in zip(c, s)])
+    full = motion_fidelity(g, g, f)
+    assert full.depth_gain == pytest.approx(1.0, abs=1e-9)
+    assert full.plane_gain == pytest.approx(1.0, abs=1e-9)
+    assert full.depth_sign_agreement == pytest.approx(1.0)
+    half = g.copy()
+    half[..., 2] *= 0.5
+    h = motion_fidelity(half, g, f)
+    assert h.depth_gain == pytest.approx(0.5, abs=1e-9)
+    assert h.plane_gain == pytest.approx(1.0, abs=1e-9)
+    mirror = g.copy()
+    mirror[..., 2] *= -1
+    m = motion_fidelity(mirror, g, f)
+    assert m.depth_gain == pytest.approx(-1.0, abs=1e-9)
+    assert m.depth_sign_agreement == pytest.approx(0.0)
+    assert m.fidelity < h.fidelity < full.fidelity

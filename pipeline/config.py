@@ -327,6 +327,17 @@ class DynamicConfig(_Section):
         "point against its track, in units of the image side, confidence-weighted mean over "
         "visible points (independent of image size and track count)",
     )
+    relift: bool = Field(
+        False,
+        description="lift the tracks re-seeded on later frames through the current motion "
+        "estimate (at the steps of relift_at), so they constrain the motion too; without it "
+        "only the reference frame's tracks do",
+    )
+    relift_at: tuple[float, ...] = Field(
+        (0.35, 0.6, 0.85),
+        description="fractions of the steps at which the re-seeded tracks are (re-)lifted "
+        "(after the time curriculum has reached every frame)",
+    )
     track_huber_px: float = Field(
         1.0, gt=0, description="Huber threshold of the track loss, in pixels at 256 px"
     )

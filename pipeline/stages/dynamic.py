@@ -328,17 +328,78 @@ def sample_frames(rng: np.random.Generator, window: int, k: int) -> np.ndarray:
 
 
 class _TrackTargets:
-    """The lifted tracks as tensors at the training resolution."""
+    """The lifted tracks as tensors at the training resolution.
+
+    Reference tracks are lifted once, on the rest mesh (the tracks stage). Tracks re-seeded
+    on a later frame s have no rest-mesh point; :meth:`relift` gives them one through the
+    current motion estimate: the skinned mesh at frame s is picked at the track's pixel
+    there, and since a face and barycentrics name the same surface point in every pose,
+    the track then constrains the motion from s on like any other."""
 
     def __init__(self, tracks: TracksResult, rest: RestModel, res: int, device) -> None:
-        keep = np.nonzero(tracks.lifted)[0]
+        self.src = tracks
+        self.rest = rest
+        self.device = device
+        self.scale = res / float(tracks.resolution)
+        self.face = tracks.face.copy()  # -1 = not lifted
+        self.bary = tracks.bary.copy()
+        self.relifted = np.zeros(len(self.face), bool)
+        self._build()
+
+    def _build(self) -> None:
+        tracks, device = self.src, self.device
+        keep = np.nonzero(self.face >= 0)[0]
         self.n = len(keep)
-        self.tri = rest.faces[torch.as_tensor(tracks.face[keep], device=device)]  # [M, 3]
-        self.bary = torch.as_tensor(tracks.bary[keep], dtype=torch.float32, device=device)
-        scale = res / float(tracks.resolution)
-        self.xy = torch.as_tensor(tracks.xy[:, keep] * scale, dtype=torch.float32, device=device)
+        self.tri = self.rest.faces[torch.as_tensor(self.face[keep], device=device)]  # [M, 3]
+        self.bary_t = torch.as_tensor(self.bary[keep], dtype=torch.float32, device=device)
+        xy = tracks.xy[:, keep] * self.scale
+        self.xy = torch.as_tensor(xy, dtype=torch.float32, device=device)
         w = tracks.confidence[:, keep] * tracks.visible[:, keep]
         self.weight = torch.as_tensor(w, dtype=torch.float32, device=device)  # [T, M]
+
+    @property
+    def n_relifted(self) -> int:
+        return int((self.relifted & (self.face >= 0)).sum())
+
+    @torch.no_grad()
+    def relift(self, verts_at: dict[int, Tensor]) -> None:
+        """Lift every re-seeded track through ``verts_at[s]`` (skinned vertices [V, 3] at its
+        start frame s), replacing earlier re-lifts."""
+        from pipeline.conventions import reference_camera
+        from pipeline.stages.tracks import pick_surface
+
+        tracks = self.src
+        cam = reference_camera(int(tracks.resolution))
+        faces = self.rest.faces.cpu()
+        for s, verts in verts_at.items():
+            ids = np.nonzero(tracks.start == s)[0]
+            if s == 0 or len(ids) == 0:
+                continue
+            f, b = pick_surface(verts.cpu(), faces, cam.viewmat, cam.K, tracks.xy[s, ids])
+            self.face[ids], self.bary[ids] = f, b
+            self.relifted[ids] = True
+        self._build()
+
+    def state(self) -> dict:
+        """Tensors only (checkpoints are read with ``weights_only``)."""
+        return {
+            "face": torch.from_numpy(self.face.copy()),
+            "bary": torch.from_numpy(self.bary.copy()),
+            "relifted": torch.from_numpy(self.relifted.copy()),
+        }
+
+    def load_state(self, state: dict) -> None:
+        self.face = state["face"].numpy().astype(np.int64)
+        self.bary = state["bary"].numpy().astype(np.float32)
+        self.relifted = state["relifted"].numpy().astype(bool)
+        self._build()
+
+
+def relift_steps(cfg: DynamicConfig) -> list[int]:
+    """The steps at which re-seeded tracks are lifted through the current motion."""
+    if not (cfg.tracks and cfg.relift):
+        return []
+    return sorted({max(1, round(f * cfg.steps)) for f in cfg.relift_at if 0 < f < 1})
 
 
 class _Objective:
@@ -381,7 +442,7 @@ class _Objective:
         """The track loss of the sampled frames (``pipeline.losses.tracks``)."""
         tt = self.tracks
         assert tt is not None
-        pts = surface_points(sk.verts, tt.tri, tt.bary)  # [F, M, 3]
+        pts = surface_points(sk.verts, tt.tri, tt.bary_t)  # [F, M, 3]
         uv, z = project_points(pts, self.viewmat, self.K)
         sel = torch.as_tensor(idx, dtype=torch.long, device=uv.device)
         w = tt.weight[sel].clone()
@@ -391,6 +452,19 @@ class _Objective:
             alpha = out.alpha.detach()[..., 0]
             w[j] = w[j] * depth_visible(uv[j].detach(), z[j].detach(), depth, alpha, tol)
         return track_loss(uv, tt.xy[sel], w, float(self.res), self.cfg.track_huber_px)
+
+    @torch.no_grad()
+    def relift(self, net: DeformationNetwork) -> None:
+        """Re-lift the re-seeded tracks through the motion ``net`` gives now."""
+        tt = self.tracks
+        if tt is None:
+            return
+        starts = sorted(int(s) for s in np.unique(tt.src.start) if s > 0)
+        if not starts:
+            return
+        sel = torch.as_tensor(starts, dtype=torch.long, device=self.times.device)
+        sk, _ = self.rest.deform(net, self.times[sel])
+        tt.relift({s: sk.verts[j] for j, s in enumerate(starts)})
 
     def __call__(self, net: DeformationNetwork, idx: np.ndarray):
         cfg, rest = self.cfg, self.rest
@@ -505,6 +579,8 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
                 rest.rest_depth.copy_(state["rest_depth"])
         opt.load_state_dict(state["optim"])
         restore_rng_state(state["rng"], np_rng, torch_gen)
+        if objective.tracks is not None and state.get("tracks") is not None:
+            objective.tracks.load_state(state["tracks"])
         start = int(state["step"])
 
     def save(step: int) -> None:
@@ -517,10 +593,12 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
                 else rest.rest_depth.detach().cpu().clone(),
                 "optim": opt.state_dict(),
                 "rng": rng_state(np_rng, torch_gen),
+                "tracks": None if objective.tracks is None else objective.tracks.state(),
             }
         )
 
     total = cfg.steps
+    relifts = set(relift_steps(cfg)) if objective.tracks is not None else set()
     terms: dict[str, Tensor] = {}
     t_loop, c_loop = time.perf_counter(), time.process_time()
     for step in range(start, total):
@@ -529,6 +607,13 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
             raise StageInterrupted(ctx.stage, step)
         for group in opt.param_groups:
             group["lr"] = group["base"] * lr_factor(step, total, cfg.lr_final_factor)
+        if step in relifts:
+            objective.relift(net)
+            assert objective.tracks is not None
+            ctx.log(
+                f"step {step}: {objective.tracks.n_relifted} re-seeded tracks lifted through "
+                "the current motion"
+            )
         idx = sample_frames(np_rng, frame_window(step, total, T, cfg), cfg.frames_per_step)
         opt.zero_grad(set_to_none=True)
         loss, terms, rgb = objective(net, idx)

@@ -110,6 +110,54 @@ def lift_seeds(
     return face, bary
 
 
+def pick_surface(
+    verts: "torch.Tensor",
+    faces: "torch.Tensor",
+    viewmat: np.ndarray,
+    K: np.ndarray,
+    seeds_xy: np.ndarray,
+    chunk: int = 256,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`lift_seeds` for a few seeds on a posed mesh, in torch and without a raster:
+    each seed pixel centre is tested against every projected triangle (2D barycentrics,
+    the nearest covering triangle by interpolated depth wins) and the barycentrics are made
+    perspective-correct (λ_k / z_k, normalised). Face -1 where no front triangle covers the
+    seed. ~100x faster than rasterising the whole image for the few hundred seeds the
+    dynamic stage re-lifts per frame."""
+    import torch
+
+    from pipeline.conventions.cameras import project_points
+
+    with torch.no_grad():
+        uv, z = project_points(verts.detach().double(), viewmat, K)
+        tri_uv, tri_z = uv[faces], z[faces]  # [F, 3, 2], [F, 3]
+        a, b, c = tri_uv[:, 0], tri_uv[:, 1], tri_uv[:, 2]
+        det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+        ok_face = (det.abs() > 1e-12) & (tri_z > 0).all(-1)
+        safe = torch.where(det.abs() > 1e-12, det, torch.ones_like(det))
+        pts = torch.as_tensor(np.asarray(seeds_xy, np.float64), dtype=torch.float64)
+        face = np.full(len(pts), -1, np.int64)
+        bary = np.zeros((len(pts), 3), np.float32)
+        for s0 in range(0, len(pts), chunk):
+            p = pts[s0 : s0 + chunk, None, :]  # [S, 1, 2]
+            l1 = ((p[..., 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
+                  - (c[:, 0] - a[:, 0]) * (p[..., 1] - a[:, 1])) / safe  # fmt: skip
+            l2 = ((b[:, 0] - a[:, 0]) * (p[..., 1] - a[:, 1])
+                  - (p[..., 0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / safe  # fmt: skip
+            lam = torch.stack([1.0 - l1 - l2, l1, l2], -1)  # [S, F, 3] screen-space
+            inside = (lam >= -1e-9).all(-1) & ok_face
+            depth = 1.0 / (lam / tri_z).sum(-1)  # perspective-correct depth
+            depth = torch.where(inside, depth, torch.full_like(depth, float("inf")))
+            best = depth.argmin(-1)
+            hit = torch.isfinite(depth.gather(1, best[:, None])[:, 0])
+            lb = lam[torch.arange(len(best)), best] / tri_z[best]
+            lb = lb / lb.sum(-1, keepdim=True)
+            rows = np.arange(s0, s0 + len(best))[hit.numpy()]
+            face[rows] = best[hit].numpy()
+            bary[rows] = lb[hit].float().numpy()
+    return face, bary
+
+
 def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> TracksResult:
     cfg = config.tracks
     pre, ref = inputs.preprocess, inputs.refine

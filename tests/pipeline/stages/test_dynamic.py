@@ -173,7 +173,10 @@ def test_graph_cache_is_keyed_by_config(done_job, tmp_path):
     assert load_graph(j / "dynamic" / "graph.npz").metric == "euclidean"
 
 
-def test_stop_and_resume_equals_a_straight_run(done_job, tmp_path):
+@pytest.mark.parametrize("extra", [(), ("dynamic.relift=true",)], ids=["plain", "relift"])
+def test_stop_and_resume_equals_a_straight_run(done_job, tmp_path, extra):
+    """With ``relift`` the re-lifted tracks (at steps 7, 12 and 17 of 20) are part of the
+    checkpoint: stopping at 12 and resuming matches the straight run."""
     job, _ = done_job
     j = _static_copy(job, tmp_path / "j", with_graph=True)
     calls = {"n": 0}
@@ -182,7 +185,7 @@ def test_stop_and_resume_equals_a_straight_run(done_job, tmp_path):
         calls["n"] += 1
         return calls["n"] > 12
 
-    cfg = _cfg("dynamic.steps=20")
+    cfg = _cfg("dynamic.steps=20", *extra)
     with pytest.raises(StageInterrupted) as exc:
         run_stage(j, "dynamic", cfg, should_stop=stop_after_12)
     assert exc.value.step == 12

@@ -250,11 +250,12 @@ class DynamicConfig(_Section):
         4, ge=1, le=64, description="frames sampled per step, without replacement (paper 8)"
     )
     lr: float = Field(
-        1e-3,
+        2e-3,
         gt=0,
         le=1,
         description="Adam learning rate of Ψ (paper 3.2e-4 for 2000 steps of 8 frames; the "
-        "preview sees ~7x fewer frame-steps, so it starts ~3x higher and decays)",
+        "preview sees ~7x fewer frame-steps, so it starts ~6x higher and decays: motion "
+        "along the view axis is learned slowly, docs/tracks.md §5)",
     )
     lr_final_factor: float = Field(
         0.1, gt=0, le=1, description="the rate decays exponentially to this fraction"
@@ -352,6 +353,15 @@ class DynamicConfig(_Section):
         description="learn the rest shape's depth along the reference camera's rays (one "
         "offset per node, blended to the vertices; frame 0 looks the same): the static "
         "depth is a guess from the silhouette, and the motion in the tracks corrects it",
+    )
+    rest_depth_scale: bool = Field(
+        False,
+        description="learn one scale of the rest shape's depth relief along the reference "
+        "rays (frame 0 looks the same): the inflated static mesh has a round section, and a "
+        "flat part that turns only fits the silhouettes once its depth is right",
+    )
+    lr_depth_scale: float = Field(
+        3e-3, gt=0, le=1, description="Adam learning rate of the depth scale (log units)"
     )
     lr_rest_depth: float = Field(
         1e-3, gt=0, le=1, description="Adam learning rate of the rest-depth offsets (world units)"

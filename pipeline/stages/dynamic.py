@@ -227,27 +227,49 @@ class RestModel:
         # Rest depth along the reference rays (``DynamicConfig.rest_depth``): one offset per
         # node, blended to the vertices with the graph weights, each vertex moving along
         # the ray from the reference camera through it, so frame 0 looks the same.
+        # ``rest_depth_scale``: one log-scale of the depth relief instead, about the middle
+        # of the mesh's depth range along the same rays (the static stage's inflation guesses
+        # a round section; a flat bar is ~2x shallower, and only the motion can tell).
         self.rest_depth: torch.nn.Parameter | None = None
-        if cfg.rest_depth:
+        self.depth_log_scale: torch.nn.Parameter | None = None
+        if cfg.rest_depth or cfg.rest_depth_scale:
             from pipeline.conventions import reference_camera
 
             centre = torch.as_tensor(
                 reference_camera(64).position, dtype=torch.float32, device=device
             )
             ray = self.verts - centre
-            self.rays = ray / ray.norm(dim=-1, keepdim=True)
+            self.ray_depth = ray.norm(dim=-1)
+            self.rays = ray / self.ray_depth[:, None]
+            self.depth_mid = 0.5 * (self.ray_depth.min() + self.ray_depth.max())
+        if cfg.rest_depth:
             self.rest_depth = torch.nn.Parameter(
                 torch.zeros(self.graph.node_positions.shape[0], device=device)
             )
+        if cfg.rest_depth_scale:
+            self.depth_log_scale = torch.nn.Parameter(torch.zeros((), device=device))
+
+    @property
+    def learns_shape(self) -> bool:
+        return self.rest_depth is not None or self.depth_log_scale is not None
+
+    def shape_parameters(self) -> list[torch.nn.Parameter]:
+        return [p for p in (self.rest_depth, self.depth_log_scale) if p is not None]
 
     def rest_shape(self) -> tuple[Float[Tensor, "V 3"], DeformationGraph]:
         """The rest vertices and graph, with the learned depth offsets applied (computed once
         per step by the caller and passed on: it is differentiable in the offsets)."""
-        if self.rest_depth is None:
+        if not self.learns_shape:
             return self.verts, self.graph
         g = self.graph
-        dv = (g.weights * self.rest_depth[g.neighbors]).sum(-1)
-        v = self.verts + dv[:, None] * self.rays
+        v = self.verts
+        if self.rest_depth is not None:
+            dv = (g.weights * self.rest_depth[g.neighbors]).sum(-1)
+            v = v + dv[:, None] * self.rays
+        if self.depth_log_scale is not None:
+            d = self.ray_depth
+            scaled = self.depth_mid + torch.exp(self.depth_log_scale) * (d - self.depth_mid)
+            v = v + (scaled - d)[:, None] * self.rays
         moved = DeformationGraph(
             node_positions=v[g.node_vertex],
             node_vertex=g.node_vertex,
@@ -259,14 +281,14 @@ class RestModel:
 
     def rest_edge_lengths(self, rest_verts: Tensor) -> Tensor:
         """Edge lengths of ``rest_verts`` (the stored ones while the rest shape is fixed)."""
-        if self.rest_depth is None:
+        if not self.learns_shape:
             return self.rest_edge_len
         e = self.edges
         return (rest_verts[e[:, 0]] - rest_verts[e[:, 1]]).norm(dim=-1)
 
     def arap_at(self, rest_verts: Tensor) -> ArapWeights | None:
         """The ARAP rest data for ``rest_verts`` (same cotangent weights)."""
-        if self.arap is None or self.rest_depth is None:
+        if self.arap is None or not self.learns_shape:
             return self.arap
         i, j = self.arap.edges[:, 0], self.arap.edges[:, 1]
         d = rest_verts[i] - rest_verts[j]
@@ -569,14 +591,20 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
     if rest.rest_depth is not None:
         groups.append({"params": [rest.rest_depth], "lr": cfg.lr_rest_depth,
                        "base": cfg.lr_rest_depth})  # fmt: skip
+    if rest.depth_log_scale is not None:
+        groups.append({"params": [rest.depth_log_scale], "lr": cfg.lr_depth_scale,
+                       "base": cfg.lr_depth_scale})  # fmt: skip
     opt = torch.optim.Adam(groups)
     start = 0
     state = ctx.load_checkpoint()
     if state is not None:
         net.load_state_dict(state["net"])
-        if rest.rest_depth is not None and "rest_depth" in state:
+        if rest.rest_depth is not None and state.get("rest_depth") is not None:
             with torch.no_grad():
                 rest.rest_depth.copy_(state["rest_depth"])
+        if rest.depth_log_scale is not None and state.get("depth_log_scale") is not None:
+            with torch.no_grad():
+                rest.depth_log_scale.copy_(state["depth_log_scale"])
         opt.load_state_dict(state["optim"])
         restore_rng_state(state["rng"], np_rng, torch_gen)
         if objective.tracks is not None and state.get("tracks") is not None:
@@ -591,6 +619,9 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
                 "rest_depth": None
                 if rest.rest_depth is None
                 else rest.rest_depth.detach().cpu().clone(),
+                "depth_log_scale": None
+                if rest.depth_log_scale is None
+                else rest.depth_log_scale.detach().cpu().clone(),
                 "optim": opt.state_dict(),
                 "rng": rng_state(np_rng, torch_gen),
                 "tracks": None if objective.tracks is None else objective.tracks.state(),
@@ -655,6 +686,9 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
             "cpu_seconds_per_step": loop_cpu / steps_run if steps_run else None,
             "seconds_this_run": time.perf_counter() - t_start,
             "final_losses": {k: float(v.detach()) for k, v in terms.items()},
+            "rest_depth_scale": None
+            if rest.depth_log_scale is None
+            else float(torch.exp(rest.depth_log_scale.detach())),
             "nc_scale": rest.nc_scale,
             "mean_edge": rest.mean_edge,
         }

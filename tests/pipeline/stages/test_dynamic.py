@@ -323,3 +323,33 @@ def test_preview_learns_the_bend_scene(tmp_path):
     )
     assert res.metrics["ref_psnr_mean"] > 28
     assert score["chamfer_learned_hi"] < 0.5 * score["chamfer_static_hi"]
+
+
+def test_rest_depth_scale_scales_the_relief_along_the_rays_and_keeps_frame_0(done_job):
+    """``rest_depth_scale``: one learned log-scale of the rest shape's depth relief along the
+    reference rays. At log(0.5) the ray-depth range halves about its middle, every vertex
+    projects where it did (frame 0 looks the same), and the scale gets a gradient."""
+    from pipeline.conventions.cameras import project_points
+
+    job, _ = done_job
+    ref = load_refine(job / "refine")
+    cam = load_preprocess(job / "preprocess").camera
+    cfg = _cfg("dynamic.rest_depth_scale=true").dynamic
+    graph = load_graph(job / "dynamic" / "graph.npz")
+    rest = dynamic.RestModel(ref, graph, cfg, torch.device("cpu"))
+    assert rest.learns_shape and rest.rest_depth is None
+    v0, g0 = rest.rest_shape()
+    assert torch.allclose(v0, rest.verts, atol=1e-6)  # scale 1 at the start
+    with torch.no_grad():
+        rest.depth_log_scale.fill_(np.log(0.5))
+    v, g = rest.rest_shape()
+    centre = torch.as_tensor(cam.position, dtype=torch.float32)
+    d0, d = (rest.verts - centre).norm(dim=-1), (v - centre).norm(dim=-1)
+    assert float(d.max() - d.min()) == pytest.approx(0.5 * float(d0.max() - d0.min()), rel=1e-4)
+    uv0, _ = project_points(rest.verts.double(), cam.viewmat, cam.K)
+    uv, _ = project_points(v.double(), cam.viewmat, cam.K)
+    assert float((uv - uv0).abs().max()) < 1e-3
+    assert torch.equal(g.node_positions, v[graph.node_vertex])
+    assert float(rest.rest_edge_lengths(v).mean()) < float(rest.rest_edge_len.mean())
+    v.sum().backward()
+    assert rest.depth_log_scale.grad is not None and torch.isfinite(rest.depth_log_scale.grad)

@@ -666,6 +666,15 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
     result = _final_result(net, rest, ref, pre, device)
     metrics = _evaluate(result, rest, pre, cfg, ctx.stage_dir)
     metrics["track_error_px"] = _track_errors(result, inputs.tracks, pre)
+    # A ReLU trunk that died in training outputs the same transform for every time: the
+    # result then does not move at all (seen once, bench htwist tracks_off at lr 2e-3).
+    spread = float(metrics["max_vertex_motion"])
+    metrics["motion_collapsed"] = bool(T > 1 and spread <= 1e-6 * float(pre.record.object_radius))
+    if metrics["motion_collapsed"]:
+        ctx.log(
+            "warning: the learned motion does not change over time (the deformation "
+            "network's hidden units died in training); try a lower dynamic.lr or another seed"
+        )
     metrics.update(
         {
             "steps": total,

@@ -141,6 +141,7 @@ def test_a_short_run_learns_the_motion(done_job):
     assert gain[1:].mean() > 3.0, (m["ref_psnr"], m["rest_psnr"])
     assert m["ref_mask_iou_mean"] > m["rest_mask_iou_mean"] + 0.02
     assert m["max_vertex_motion"] > 0.02
+    assert m["motion_collapsed"] is False
 
 
 def test_step_zero_is_the_rest_pose(done_job, tmp_path):
@@ -161,6 +162,7 @@ def test_step_zero_is_the_rest_pose(done_job, tmp_path):
         assert dots.min() > 1 - 1e-6
     m = res.metrics
     np.testing.assert_allclose(m["ref_psnr"], m["rest_psnr"], atol=1e-3)
+    assert m["motion_collapsed"] is True  # no step: nothing moves, and the stage says so
     assert m["graph"]["cached"] is True  # the graph came from graph.npz
 
 

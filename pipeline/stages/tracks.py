@@ -26,6 +26,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -34,6 +35,9 @@ from pipeline.stages.artifacts import PreprocessResult, RefineResult, write_json
 from pipeline.stages.context import StageContext, atomic_write_bytes
 from pipeline.stages.errors import PipelineError
 from pipeline.tracking import TrackingError, TrackParams, track_points
+
+if TYPE_CHECKING:
+    import torch
 
 TRACKS_NAME = "tracks.npz"
 OVERLAY_NAME = "overlay.png"
@@ -111,8 +115,8 @@ def lift_seeds(
 
 
 def pick_surface(
-    verts: "torch.Tensor",
-    faces: "torch.Tensor",
+    verts: torch.Tensor,
+    faces: torch.Tensor,
     viewmat: np.ndarray,
     K: np.ndarray,
     seeds_xy: np.ndarray,

@@ -8,10 +8,10 @@ import torch
 import trimesh
 
 from pipeline.conventions.rotations import so3_exp
+from pipeline.geometry.mesh_ops import unique_edges
 from pipeline.losses import arap_energy, arap_weights
 from pipeline.losses.arap import cauchy
 from pipeline.losses.tracks import edge_strain
-from pipeline.geometry.mesh_ops import unique_edges
 
 
 def _sphere():

@@ -253,9 +253,6 @@ class RestModel:
     def learns_shape(self) -> bool:
         return self.rest_depth is not None or self.depth_log_scale is not None
 
-    def shape_parameters(self) -> list[torch.nn.Parameter]:
-        return [p for p in (self.rest_depth, self.depth_log_scale) if p is not None]
-
     def rest_shape(self) -> tuple[Float[Tensor, "V 3"], DeformationGraph]:
         """The rest vertices and graph, with the learned depth offsets applied (computed once
         per step by the caller and passed on: it is differentiable in the offsets)."""
@@ -365,7 +362,6 @@ class _TrackTargets:
         self.scale = res / float(tracks.resolution)
         self.face = tracks.face.copy()  # -1 = not lifted
         self.bary = tracks.bary.copy()
-        self.relifted = np.zeros(len(self.face), bool)
         self._build()
 
     def _build(self) -> None:
@@ -381,7 +377,7 @@ class _TrackTargets:
 
     @property
     def n_relifted(self) -> int:
-        return int((self.relifted & (self.face >= 0)).sum())
+        return int(((self.src.start > 0) & (self.face >= 0)).sum())
 
     @torch.no_grad()
     def relift(self, verts_at: dict[int, Tensor]) -> None:
@@ -399,7 +395,6 @@ class _TrackTargets:
                 continue
             f, b = pick_surface(verts.cpu(), faces, cam.viewmat, cam.K, tracks.xy[s, ids])
             self.face[ids], self.bary[ids] = f, b
-            self.relifted[ids] = True
         self._build()
 
     def state(self) -> dict:
@@ -407,13 +402,11 @@ class _TrackTargets:
         return {
             "face": torch.from_numpy(self.face.copy()),
             "bary": torch.from_numpy(self.bary.copy()),
-            "relifted": torch.from_numpy(self.relifted.copy()),
         }
 
     def load_state(self, state: dict) -> None:
         self.face = state["face"].numpy().astype(np.int64)
         self.bary = state["bary"].numpy().astype(np.float32)
-        self.relifted = state["relifted"].numpy().astype(bool)
         self._build()
 
 

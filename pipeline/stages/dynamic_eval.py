@@ -398,8 +398,9 @@ def motion_fidelity(
         raise EvaluationError("motion fidelity needs at least two frames")
     tie = closest_surface_point(r[0], g_all[0], truth_faces)
     g = tie.at(g_all)  # [T, V, 3]
-    truth_disp = np.linalg.norm(g - g[:1], axis=-1)  # [T, V]
-    err = np.linalg.norm((r - r[:1]) - (g - g[:1]), axis=-1)  # [T, V]
+    d_r, d_g = r - r[:1], g - g[:1]  # displacements from frame 0, [T, V, 3]
+    truth_disp = np.linalg.norm(d_g, axis=-1)  # [T, V]
+    err = np.linalg.norm(d_r - d_g, axis=-1)  # [T, V]
     moving = np.arange(1, len(r))
     n = math.ceil(len(moving) / 2)
     rank = np.argsort(-truth_disp[moving].mean(1), kind="stable")
@@ -409,8 +410,7 @@ def motion_fidelity(
         raise EvaluationError("the ground truth does not move: motion fidelity is undefined")
     e_f, d_f = err[frames].mean(1), truth_disp[frames].mean(1)
     per = [1.0 - float(e) / float(d) if d > 0 else float("nan") for e, d in zip(e_f, d_f)]
-    dr, dg = (r - r[:1])[frames], (g - g[:1])[frames]
-    depth_gain, plane_gain, sign = depth_and_plane_gains(dr, dg)
+    depth_gain, plane_gain, sign = depth_and_plane_gains(d_r[frames], d_g[frames])
     return MotionScore(
         1.0 - e_hi / d_hi,
         per,

@@ -32,6 +32,8 @@ import redis  # noqa: E402
 import websockets  # noqa: E402
 
 from api_schema import LogEvent  # noqa: E402
+
+SUPPORT = Path(__file__).resolve().parents[1] / "tests" / "support"  # the stub stage runner
 from api_schema.store import Keys, utcnow  # noqa: E402
 from service.embedded import RedisServer, free_port  # noqa: E402
 from worker.store import WorkerStore  # noqa: E402
@@ -188,7 +190,9 @@ def main() -> int:
         "DM4D_MODE": "development",
         "DM4D_API_KEYS": f"bench:{KEY}",
         "DM4D_MAX_ACTIVE_JOBS_PER_KEY": "100000",
-        "DM4D_STAGE_RUNNER": "stub",
+        # the tests' stand-in runner (tests/support), loaded by dotted path
+        "DM4D_STAGE_RUNNER": "dm4d_stub_runner:RUNNER",
+        "PYTHONPATH": os.pathsep.join([str(SUPPORT), os.environ.get("PYTHONPATH", "")]),
         "DM4D_STUB_STEP_S": "0.001",
     }
     procs = [

@@ -75,12 +75,6 @@ def register_serve(subparsers: Any) -> None:
     )
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument(
-        "--stage-runner",
-        choices=["pipeline", "stub"],
-        default=os.environ.get("DM4D_STAGE_RUNNER", "pipeline"),
-        help="'stub' runs test stages instead of the pipeline",
-    )
-    p.add_argument(
         "--demo",
         type=Path,
         default=None,
@@ -138,7 +132,6 @@ def _serve(args: argparse.Namespace) -> int:
     logs.mkdir(exist_ok=True)
     env = dict(os.environ)
     env["DM4D_DATA_DIR"] = str(data_dir)
-    env["DM4D_STAGE_RUNNER"] = args.stage_runner
     key = None
     if not env.get("DM4D_API_KEYS"):
         # hex, so a key never starts with "-" (argparse would read "--api-key -x…" as a flag)

@@ -96,7 +96,8 @@ class _Collector:
             return
         chunk = data[start:end]
         if self._part_is_file:
-            assert self._fh is not None
+            if self._fh is None:  # cannot happen: on_headers_finished opened it
+                raise RuntimeError("upload part data before its headers")
             self.upload.size += len(chunk)
             if self.upload.size > self.max_bytes:
                 self.error = _too_large(self.max_bytes)

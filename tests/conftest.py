@@ -14,6 +14,15 @@ import pytest
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".numba"))
 
+# Test-only modules (the stub stage runner, loaded by workers by dotted path) live in
+# tests/support: importable here and in every process a test starts, never installed.
+SUPPORT = str(Path(__file__).resolve().parent / "support")
+if SUPPORT not in sys.path:
+    sys.path.insert(0, SUPPORT)
+_pp = os.environ.get("PYTHONPATH", "")
+if SUPPORT not in _pp.split(os.pathsep):
+    os.environ["PYTHONPATH"] = SUPPORT + (os.pathsep + _pp if _pp else "")
+
 
 def _has_cuda() -> bool:
     try:

@@ -27,12 +27,6 @@ def register_worker(subparsers: Any) -> None:
     p.add_argument("--burst", action="store_true", help="exit when the queue is empty")
     p.add_argument("--redis-url", default=None, help="overrides REDIS_URL")
     p.add_argument("--data-dir", default=None, help="overrides DM4D_DATA_DIR")
-    p.add_argument(
-        "--stage-runner",
-        choices=["pipeline", "stub"],
-        default=None,
-        help="overrides DM4D_STAGE_RUNNER",
-    )
     p.set_defaults(func=_main)
 
 
@@ -42,8 +36,6 @@ def _main(args: argparse.Namespace) -> int:
         os.environ["REDIS_URL"] = args.redis_url
     if args.data_dir:
         os.environ["DM4D_DATA_DIR"] = args.data_dir
-    if args.stage_runner:
-        os.environ["DM4D_STAGE_RUNNER"] = args.stage_runner
     from worker.settings import WorkerSettings
 
     settings = WorkerSettings()
@@ -58,9 +50,10 @@ def _main(args: argparse.Namespace) -> int:
     import redis
 
     from worker.rq_glue import make_worker
+    from worker.tasks import record_killed_horse
 
     conn = redis.Redis.from_url(settings.redis_url)
-    worker = make_worker(settings, conn, name=args.name)
+    worker = make_worker(settings, conn, name=args.name, on_horse_killed=record_killed_horse)
     log.info(
         "worker %s on queue %s (runner: %s)", worker.name, settings.queue, settings.stage_runner
     )

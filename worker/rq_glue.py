@@ -20,6 +20,7 @@ import logging
 import os
 import signal
 import sys
+from collections.abc import Callable
 from typing import Any
 
 import redis
@@ -28,6 +29,7 @@ from rq.exceptions import InvalidJobOperation, NoSuchJobError
 from rq.job import Job, JobStatus
 
 from worker.settings import WorkerSettings
+from worker.signals import request_shutdown
 
 log = logging.getLogger(__name__)
 PR_SET_PDEATHSIG = 1
@@ -71,14 +73,11 @@ def die_with_parent(expected_parent: int) -> None:
         os._exit(1)
 
 
-def _horse_sigterm(signum: int, frame: Any) -> None:
-    from worker.tasks import SHUTDOWN
-
-    SHUTDOWN.set()
-
-
 class Dm4dWorker(Worker):
     heartbeat_grace_s = 4
+    # on_horse_killed(job, ret_val), after rq's own handling; make_worker sets it per
+    # instance (worker.tasks.record_killed_horse), so this module never imports the tasks
+    on_horse_killed: Callable[[Job, Any], None] | None = None
 
     def get_heartbeat_ttl(self, job: Job, working_time: float = 0.0) -> int:
         return int(self.job_monitoring_interval + self.heartbeat_grace_s)
@@ -86,7 +85,7 @@ class Dm4dWorker(Worker):
     def setup_work_horse_signals(self) -> None:
         super().setup_work_horse_signals()
         die_with_parent(self._parent_pid)
-        signal.signal(signal.SIGTERM, _horse_sigterm)
+        signal.signal(signal.SIGTERM, request_shutdown)
 
     def fork_work_horse(self, job: Job, queue: Queue) -> None:
         self._parent_pid = os.getpid()
@@ -112,26 +111,22 @@ class Dm4dWorker(Worker):
 
     def handle_work_horse_killed(self, job: Job, retpid: Any, ret_val: Any, rusage: Any) -> None:
         super().handle_work_horse_killed(job, retpid, ret_val, rusage)
-        from worker.store import store_for
-        from worker.tasks import handle_failure
-
-        settings = WorkerSettings()
+        if self.on_horse_killed is None:
+            return
         try:
-            handle_failure(
-                store_for(settings),
-                settings,
-                job,
-                WorkHorseKilled,
-                WorkHorseKilled(str(ret_val)),
-                None,
-            )
+            self.on_horse_killed(job, ret_val)
         except Exception:
             log.exception("recording the killed horse of %s failed", job.id)
 
 
-def make_worker(settings: WorkerSettings, conn: redis.Redis, name: str | None = None) -> Dm4dWorker:
+def make_worker(
+    settings: WorkerSettings,
+    conn: redis.Redis,
+    name: str | None = None,
+    on_horse_killed: Callable[[Job, Any], None] | None = None,
+) -> Dm4dWorker:
     Dm4dWorker.heartbeat_grace_s = settings.heartbeat_grace_s
-    return Dm4dWorker(
+    worker = Dm4dWorker(
         [settings.queue],
         name=name,
         connection=conn,
@@ -139,6 +134,8 @@ def make_worker(settings: WorkerSettings, conn: redis.Redis, name: str | None = 
         worker_ttl=settings.worker_ttl,
         job_monitoring_interval=settings.heartbeat_s,
     )
+    worker.on_horse_killed = on_horse_killed  # an instance attribute: not bound to the worker
+    return worker
 
 
 def cancel_pending(conn: redis.Redis | None, rq_ids: list[str], settings: WorkerSettings) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
 
 from pydantic import AliasChoices, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -25,9 +24,11 @@ class WorkerSettings(BaseSettings):
     )
     queue: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
     key_prefix: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
-    stage_runner: Literal["pipeline", "stub"] = Field(
+    stage_runner: str = Field(
         default="pipeline",
-        description="'pipeline' = pipeline.runner.run_stage; 'stub' = test stages",
+        pattern=r"^(pipeline|[A-Za-z_][\w.]*:[A-Za-z_]\w*)$",
+        description="'pipeline', or the 'package.module:attribute' of a runner object "
+        "(worker.runner; tests load their stand-in this way)",
     )
     heartbeat_s: int = Field(
         default=2,

@@ -1,85 +1,25 @@
-"""Which stage runner a worker uses, and job options -> pipeline config.
+"""Job options -> pipeline config, and the job's ``config.json``.
 
-``pipeline`` (the default) is ``pipeline.runner.run_stage``; ``stub`` is
-``worker.stub_stages.run_stage``, a stand-in with the same signature and the same
-checkpoint/manifest behaviour for tests. Both are imported lazily, in the work-horse.
+The pipeline is imported by name, lazily: only the work-horse needs it (the forking worker
+parent must never import torch). Which runner executes a stage is ``worker.runner``.
 """
 
 from __future__ import annotations
 
 import importlib
 import json
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 from api_schema import JobOptions
 from pipeline import fileio
 
-# The pipeline is imported by name, lazily: only the work-horse needs it (the forking
-# worker parent must never import torch), and its types stay out of this package's API.
-PipelineConfig = Any
+if TYPE_CHECKING:
+    from pipeline.config import PipelineConfig
 
 
 def _pipeline(module: str) -> Any:
     return importlib.import_module(module)
-
-
-class StageRunner(Protocol):
-    def __call__(
-        self,
-        job_dir: Path,
-        stage: str,
-        config: Any,
-        *,
-        sink: Any = None,
-        should_stop: Callable[[], bool] | None = None,
-    ) -> Path: ...
-
-
-class StageUnavailable(LookupError):
-    """The runner has no function for this stage (not written yet, or not installed)."""
-
-
-def get_runner(kind: str) -> StageRunner:
-    match kind:
-        case "stub":
-            from worker import stub_stages
-
-            return stub_stages.run_stage
-        case "pipeline":
-            fn: StageRunner = _pipeline("pipeline.runner").run_stage
-            return fn
-        case _:
-            raise ValueError(f"stage_runner must be 'pipeline' or 'stub', got {kind!r}")
-
-
-def interrupted_types(kind: str) -> tuple[type[BaseException], ...]:
-    """Exception types meaning "stopped at a checkpoint because should_stop() was true"."""
-    from worker.stub_stages import StubInterrupted
-
-    types: list[type[BaseException]] = [StubInterrupted]
-    if kind == "pipeline":
-        si = getattr(_pipeline("pipeline.runner"), "StageInterrupted", None)
-        if isinstance(si, type) and issubclass(si, BaseException):
-            types.append(si)
-    return tuple(types)
-
-
-def stage_available(kind: str, stage: str) -> bool:
-    if kind == "stub":
-        return True
-    funcs = getattr(_pipeline("pipeline.runner"), "STAGE_FUNCS", None)
-    return funcs is None or stage in funcs
-
-
-def deterministic_errors(kind: str) -> tuple[type[BaseException], ...]:
-    """Errors that would recur on a retry (bad input, missing stage): fail the job at once.
-    Instances carry a machine-readable ``code`` (``pipeline.stages.errors``)."""
-    if kind != "pipeline":
-        return ()
-    err = getattr(_pipeline("pipeline.runner"), "PipelineError", None)
-    return (err,) if isinstance(err, type) and issubclass(err, BaseException) else ()
 
 
 def build_config(options: JobOptions, matting_models: str = "") -> PipelineConfig:
@@ -110,7 +50,8 @@ def build_config(options: JobOptions, matting_models: str = "") -> PipelineConfi
         overrides["preprocess.matting_model_path"] = str(
             matting.resolve_model(options.matting_model, registry)
         )
-    return preset(options.preset).with_overrides(overrides) if overrides else preset(options.preset)
+    config: PipelineConfig = preset(options.preset)
+    return config.with_overrides(overrides) if overrides else config
 
 
 def write_config(job_dir: Path, config: PipelineConfig) -> None:

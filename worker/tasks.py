@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import threading
 import time
 import traceback
 from pathlib import Path
@@ -37,24 +36,15 @@ from api_schema.jobs import MaskInfo
 from api_schema.store import JobRecord, encode_fields, utcnow
 from worker import artifacts, rq_glue
 from worker.lease import Lease, LeaseBusy
+from worker.runner import RunnerNotFound, StageRunner, load_runner
 from worker.settings import WorkerSettings
+from worker.signals import SHUTDOWN
 from worker.sink import RedisProgressSink
-from worker.stages import (
-    StageUnavailable,
-    build_config,
-    deterministic_errors,
-    get_runner,
-    interrupted_types,
-    stage_available,
-    write_config,
-)
+from worker.stages import build_config, write_config
 from worker.store import WorkerStore, store_for
 
 log = logging.getLogger(__name__)
 
-# Set by the work-horse's SIGTERM handler (worker.rq_glue): stop at the next step,
-# checkpoint, requeue.
-SHUTDOWN = threading.Event()
 REQUEUE = Retry(max=1000)  # shutdown requeues are not failures; RQ counts them apart
 
 
@@ -93,9 +83,20 @@ def run_stage(job_id: str, stage: str) -> Any:
 
 
 class StageTask:
-    def __init__(self, settings: WorkerSettings, store: WorkerStore) -> None:
+    """One stage of one job; ``runner`` defaults to the one ``settings.stage_runner`` names."""
+
+    def __init__(
+        self, settings: WorkerSettings, store: WorkerStore, runner: StageRunner | None = None
+    ) -> None:
         self.settings = settings
         self.store = store
+        self._runner = runner
+
+    @property
+    def runner(self) -> StageRunner:
+        if self._runner is None:
+            self._runner = load_runner(self.settings.stage_runner)
+        return self._runner
 
     def run(self, job_id: str, stage: str, rq_job: Job | None) -> Any:
         rec = self.store.get(job_id)
@@ -137,13 +138,21 @@ class StageTask:
             return {"skipped": "state changed"}
         job_dir = s.jobs_dir / rec.id
         try:
-            if not stage_available(s.stage_runner, stage):
-                raise StageUnavailable(f"the pipeline has no {stage!r} stage yet")
+            runner = self.runner
+        except RunnerNotFound as exc:  # a deployment error: every stage would fail alike
+            return self._failed(rec, stage, ErrorCode.stage_unavailable, str(exc), rq_job)
+        try:
+            if not runner.has_stage(stage):
+                return self._failed(
+                    rec,
+                    stage,
+                    ErrorCode.stage_unavailable,
+                    f"the pipeline has no {stage!r} stage",
+                    rq_job,
+                )
             config = build_config(rec.options, s.matting_models)
             write_config(job_dir, config)
-        except StageUnavailable as exc:
-            return self._failed(rec, stage, ErrorCode.stage_unavailable, str(exc), rq_job)
-        except deterministic_errors(s.stage_runner) as exc:  # e.g. an unknown matting model
+        except runner.deterministic as exc:  # e.g. an unknown matting model
             code = str(getattr(exc, "code", ErrorCode.stage_failed.value))
             return self._failed(rec, stage, code, getattr(exc, "message", str(exc)), rq_job)
         except ValueError as exc:
@@ -152,10 +161,9 @@ class StageTask:
             self.store, rec, stage, attempt, rec.last_failure, job_dir, s.progress_interval_s
         )
         stop = StopCheck(self.store, rec.id, lease, s.stop_poll_s)
-        runner = get_runner(s.stage_runner)
         try:
-            runner(job_dir, stage, config, sink=sink, should_stop=stop)
-        except interrupted_types(s.stage_runner):
+            runner.run_stage(job_dir, stage, config, sink=sink, should_stop=stop)
+        except runner.interrupted:
             if stop.canceled or self.store.cancel_requested(rec.id):
                 self._canceled(rec, stage, rq_job, step=sink.last_step)
                 return {"canceled": True}
@@ -174,7 +182,7 @@ class StageTask:
                 {"last_failure": "shutdown"},
             )
             return REQUEUE
-        except deterministic_errors(s.stage_runner) as exc:
+        except runner.deterministic as exc:
             code = str(getattr(exc, "code", ErrorCode.stage_failed.value))
             return self._failed(rec, stage, code, getattr(exc, "message", str(exc)), rq_job)
         artifacts.register_stage(self.store, rec, stage, job_dir)
@@ -234,6 +242,13 @@ def on_stage_failure(job: Job, connection: Any, exc_type: Any, exc_value: Any, t
     """RQ ``on_failure`` callback (work-horse for raised errors, reaper for dead workers)."""
     settings = WorkerSettings()
     handle_failure(store_for(settings), settings, job, exc_type, exc_value, tb)
+
+
+def record_killed_horse(job: Job, ret_val: Any) -> None:
+    """``Dm4dWorker.on_horse_killed``: the work-horse died while its worker lived."""
+    settings = WorkerSettings()
+    exc = rq_glue.WorkHorseKilled(str(ret_val))
+    handle_failure(store_for(settings), settings, job, rq_glue.WorkHorseKilled, exc, None)
 
 
 def handle_failure(

@@ -34,6 +34,11 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import STAGES, PipelineConfig
+from pipeline.deform.errors import DeformError
+from pipeline.export.errors import ExportError
+from pipeline.geometry.inflate import InflateError
+from pipeline.losses.errors import LossError
+from pipeline.render.types import RenderError
 from pipeline.stages.context import (
     CHECKPOINT_NAME,
     NullSink,
@@ -41,11 +46,28 @@ from pipeline.stages.context import (
     StageContext,
     atomic_write_bytes,
 )
-from pipeline.stages.errors import BadJobFolder, MissingStageOutput, StageUnavailable
+from pipeline.stages.errors import BadJobFolder, MissingStageOutput, StageFailed, StageUnavailable
+from pipeline.structures.containers import StructureError
+from pipeline.synthetic.errors import SyntheticError
+from pipeline.tracking.errors import TrackingError
 
 log = logging.getLogger(__name__)
 
 MANIFEST_NAME = "manifest.json"
+
+# The library layers' own errors (each a ValueError: bad shapes, NaN, an unencodable frame)
+# are deterministic: raised inside a stage they become StageFailed with the layer's code,
+# so the worker fails the job at once instead of retrying it.
+LAYER_ERRORS: dict[type[ValueError], str] = {
+    ExportError: "export_failed",
+    RenderError: "render_failed",
+    DeformError: "deform_failed",
+    LossError: "loss_failed",
+    StructureError: "invalid_data",
+    InflateError: "coarse_failed",
+    TrackingError: "tracks_failed",
+    SyntheticError: "synthetic_failed",
+}
 INPUT_DIR = "input"
 INPUT_FIELD = "input_path"  # the Inputs field that receives <job_dir>/input/<name>
 
@@ -320,7 +342,11 @@ def run_stage(
     if resumed:
         ctx.log(f"resumed from step {resumed}")
     sink.stage_started(stage, resumed)
-    spec.run(config, ctx, inputs)
+    try:
+        spec.run(config, ctx, inputs)
+    except tuple(LAYER_ERRORS) as exc:
+        code = next(c for t, c in LAYER_ERRORS.items() if isinstance(exc, t))
+        raise StageFailed(stage, str(exc), code) from exc
     seconds = ctx.elapsed_s  # includes the time spent before a resume
     manifest: dict[str, Any] = dict(fingerprint)
     manifest.update(

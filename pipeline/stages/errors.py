@@ -122,3 +122,18 @@ class BadJobFolder(PipelineError):
     """The job folder or its input is not what the runner expects."""
 
     code = "bad_job_folder"
+
+
+class StageFailed(PipelineError):
+    """A stage's computation rejected its own data: a library layer raised its ValueError
+    (``ExportError``, ``RenderError``, ...; bad shapes, NaN, an unencodable frame). Given the
+    same inputs a retry fails the same way, so the worker fails the job at once; ``code``
+    names the layer (``export_failed``, ``render_failed``, ...)."""
+
+    code = "stage_failed"
+
+    def __init__(self, stage: str, message: str, code: str | None = None) -> None:
+        super().__init__(f"{stage}: {message}")
+        self.stage = stage
+        if code is not None:
+            self.code = code

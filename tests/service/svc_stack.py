@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import httpx
+from dm4d_stub_runner import SPEC as STUB
 
 from service.embedded import free_port
 
@@ -104,7 +105,7 @@ class Stack:
             **os.environ,
             "REDIS_URL": redis_url,
             "DM4D_DATA_DIR": str(data_dir),
-            "DM4D_STAGE_RUNNER": "stub",
+            "DM4D_STAGE_RUNNER": STUB,
             "PYTHONFAULTHANDLER": "1",
             "DM4D_HEARTBEAT_S": "1",
             "DM4D_HEARTBEAT_GRACE_S": "3",

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
-from svc_stack import DM4D
+from svc_stack import DM4D, STUB
 
 from service.embedded import RedisServer, find_redis_server, free_port
 
@@ -51,9 +51,10 @@ def serve(data: Path, port: int) -> tuple[subprocess.Popen[str], str]:
         DM4D_HEARTBEAT_GRACE_S="3",
         DM4D_REAPER_INTERVAL_S="0.5",
         DM4D_EVENTS_BLOCK_MS="300",
+        DM4D_STAGE_RUNNER=STUB,
     )
     proc = subprocess.Popen(
-        [*DM4D, "serve", "--port", str(port), "--data-dir", str(data), "--stage-runner", "stub"],
+        [*DM4D, "serve", "--port", str(port), "--data-dir", str(data)],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

@@ -7,6 +7,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from dm4d_stub_runner import SPEC
 
 from api_schema import InputInfo, JobOptions, JobState, StatusEvent
 from api_schema.store import JobRecord, Keys, encode_event, new_job_id, utcnow
@@ -29,7 +30,7 @@ def settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> WorkerSettings:
     monkeypatch.setenv("DM4D_STUB_STEP_S", "0")
     return WorkerSettings(
         data_dir=tmp_path / "data",
-        stage_runner="stub",
+        stage_runner=SPEC,
         progress_interval_s=0.0,
         stop_poll_s=0.0,
         lease_ttl_s=1.0,

@@ -8,10 +8,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+import dm4d_stub_runner as stub_stages
 import pytest
 
 from api_schema import JobOptions
-from worker import artifacts, stub_stages
+from worker import artifacts
 from worker.lease import Lease, LeaseBusy
 from worker.stages import build_config
 from worker.store import WorkerStore

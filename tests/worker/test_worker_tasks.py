@@ -1,5 +1,5 @@
 """StageTask, the progress sink, the failure callback and the serializer, on fakeredis with
-the stub stages (no worker process)."""
+the stub stage runner of tests/support (no worker process)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,9 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+import dm4d_stub_runner as stub_stages
 import pytest
+from dm4d_stub_runner import FuncRunner
 from rq import Retry
 from rq.exceptions import AbandonedJobError
 from rq.serializers import JSONSerializer
@@ -16,7 +18,7 @@ from rq.timeouts import JobTimeoutException
 
 from api_schema import EventAdapter, JobState
 from api_schema.store import JobRecord, decode_event
-from worker import stub_stages, tasks
+from worker import signals
 from worker.rq_glue import JSONRetrySerializer
 from worker.settings import WorkerSettings
 from worker.stages import build_config
@@ -126,7 +128,7 @@ def test_retry_of_a_finished_stage_is_reported_as_complete(
 
 
 def test_cancel_flag_stops_a_running_stage(
-    store: WorkerStore, settings: WorkerSettings, job_factory: Any, monkeypatch: pytest.MonkeyPatch
+    store: WorkerStore, settings: WorkerSettings, job_factory: Any
 ) -> None:
     rec = job_factory(refine_steps=1000)
     real = stub_stages.run_stage
@@ -141,8 +143,8 @@ def test_cancel_flag_stops_a_running_stage(
 
         return real(job_dir, stage, config, sink=sink, should_stop=stop)
 
-    monkeypatch.setattr(tasks, "get_runner", lambda kind: runner)
-    assert StageTask(settings, store).run(rec.id, "refine", None) == {"canceled": True}
+    task = StageTask(settings, store, FuncRunner(runner))
+    assert task.run(rec.id, "refine", None) == {"canceled": True}
     final = record(store, rec.id)
     assert final.state == JobState.canceled and final.stage == "refine"
     last = events(store, rec.id)[-1]
@@ -161,11 +163,11 @@ def test_cancel_before_start_and_shutdown_requeue(
     assert StageTask(settings, store).run(rec.id, "preprocess", None) == {"canceled": True}
     assert not (settings.jobs_dir / rec.id / "preprocess").exists()
     rec2 = job_factory(refine_steps=10)
-    tasks.SHUTDOWN.set()
+    signals.SHUTDOWN.set()
     try:
         out = StageTask(settings, store).run(rec2.id, "refine", None)
     finally:
-        tasks.SHUTDOWN.clear()
+        signals.SHUTDOWN.clear()
     assert isinstance(out, Retry)
     r2 = record(store, rec2.id)
     assert r2.state == JobState.running and r2.last_failure == "shutdown"
@@ -183,16 +185,15 @@ class CodedError(ValueError):
 
 
 def test_deterministic_errors_fail_the_job_at_once(
-    store: WorkerStore, settings: WorkerSettings, job_factory: Any, monkeypatch: pytest.MonkeyPatch
+    store: WorkerStore, settings: WorkerSettings, job_factory: Any
 ) -> None:
     rec = job_factory()
 
     def runner(*a: Any, **k: Any) -> Path:
         raise CodedError("nothing moves in this video")
 
-    monkeypatch.setattr(tasks, "get_runner", lambda kind: runner)
-    monkeypatch.setattr(tasks, "deterministic_errors", lambda kind: (CodedError,))
-    assert StageTask(settings, store).run(rec.id, "preprocess", None) == {"failed": "no_foreground"}
+    task = StageTask(settings, store, FuncRunner(runner, deterministic=(CodedError,)))
+    assert task.run(rec.id, "preprocess", None) == {"failed": "no_foreground"}
     final = record(store, rec.id)
     assert final.state == JobState.failed and final.error is not None
     assert (final.error.code, final.error.message) == (
@@ -203,16 +204,15 @@ def test_deterministic_errors_fail_the_job_at_once(
 
 
 def test_unexpected_errors_propagate_for_rq_retry(
-    store: WorkerStore, settings: WorkerSettings, job_factory: Any, monkeypatch: pytest.MonkeyPatch
+    store: WorkerStore, settings: WorkerSettings, job_factory: Any
 ) -> None:
     rec = job_factory()
 
     def runner(*a: Any, **k: Any) -> Path:
         raise RuntimeError("disk hiccup")
 
-    monkeypatch.setattr(tasks, "get_runner", lambda kind: runner)
     with pytest.raises(RuntimeError):
-        StageTask(settings, store).run(rec.id, "preprocess", None)
+        StageTask(settings, store, FuncRunner(runner)).run(rec.id, "preprocess", None)
     assert record(store, rec.id).state == JobState.running
     assert not store.r.exists(store.keys.lease(rec.id))  # released on the way out
 
@@ -288,7 +288,7 @@ def test_event_adapter_accepts_what_the_worker_writes(
 
 
 def test_cancel_arriving_as_a_stage_finishes_still_cancels(
-    store: WorkerStore, settings: WorkerSettings, job_factory: Any, monkeypatch: pytest.MonkeyPatch
+    store: WorkerStore, settings: WorkerSettings, job_factory: Any
 ) -> None:
     rec = job_factory()
     real = stub_stages.run_stage
@@ -298,8 +298,8 @@ def test_cancel_arriving_as_a_stage_finishes_still_cancels(
         store.r.hset(store.keys.job(rec.id), "cancel_requested", "1")  # too late to interrupt
         return out
 
-    monkeypatch.setattr(tasks, "get_runner", lambda kind: runner)
-    assert StageTask(settings, store).run(rec.id, "coarse", None) == {"canceled": True}
+    task = StageTask(settings, store, FuncRunner(runner))
+    assert task.run(rec.id, "coarse", None) == {"canceled": True}
     assert record(store, rec.id).state == JobState.canceled
 
 
@@ -315,13 +315,11 @@ def test_stage_jobs_of_an_older_generation_do_nothing(
 
 
 def test_a_stage_the_pipeline_lacks_fails_the_job(
-    store: WorkerStore, settings: WorkerSettings, job_factory: Any, monkeypatch: pytest.MonkeyPatch
+    store: WorkerStore, settings: WorkerSettings, job_factory: Any
 ) -> None:
     rec = job_factory()
-    monkeypatch.setattr(tasks, "stage_available", lambda kind, stage: stage != "dynamic")
-    assert StageTask(settings, store).run(rec.id, "dynamic", None) == {
-        "failed": "stage_unavailable"
-    }
+    task = StageTask(settings, store, FuncRunner(missing=("dynamic",)))
+    assert task.run(rec.id, "dynamic", None) == {"failed": "stage_unavailable"}
     final = record(store, rec.id)
     assert final.state == JobState.failed and final.error is not None
     assert final.error.code == "stage_unavailable" and "dynamic" in final.error.message

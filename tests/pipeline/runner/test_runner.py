@@ -318,3 +318,49 @@ def test_terminal_sink_lines():
     ]
     assert format_eta(None) == "--:--" and format_eta(3725) == "1:02:05"
     assert format_bar(Progress("p", 0, 0, {})).startswith("[p] |####")
+
+
+@pytest.mark.parametrize(
+    ("error", "code"),
+    [
+        ("pipeline.export.errors:ExportError", "export_failed"),
+        ("pipeline.render.types:RenderError", "render_failed"),
+        ("pipeline.tracking.errors:TrackingError", "tracks_failed"),
+    ],
+)
+def test_a_layer_error_inside_a_stage_becomes_a_coded_pipeline_error(toy, monkeypatch, error, code):
+    import importlib
+
+    from pipeline.runner import PipelineError
+    from pipeline.stages.errors import StageFailed
+
+    mod, name = error.split(":")
+    exc_type = getattr(importlib.import_module(mod), name)
+
+    def failing(config, ctx, inputs):
+        raise exc_type("frames[3] has NaN or infinite values")
+
+    monkeypatch.setitem(
+        runner.core.STAGE_FUNCS, "preprocess", StageSpec("preprocess", failing, toy_load, ToyA)
+    )
+    src, job = toy
+    runner.import_input(src, job)
+    with pytest.raises(StageFailed) as e:
+        run_stage(job, "preprocess", _cfg())
+    assert isinstance(e.value, PipelineError) and isinstance(e.value.__cause__, exc_type)
+    assert e.value.code == code and e.value.stage == "preprocess"
+    assert e.value.message == "preprocess: frames[3] has NaN or infinite values"
+    assert not (job / "preprocess" / "manifest.json").exists()
+
+
+def test_other_errors_inside_a_stage_pass_through_for_a_retry(toy, monkeypatch):
+    def flaky(config, ctx, inputs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setitem(
+        runner.core.STAGE_FUNCS, "preprocess", StageSpec("preprocess", flaky, toy_load, ToyA)
+    )
+    src, job = toy
+    runner.import_input(src, job)
+    with pytest.raises(OSError, match="No space left"):
+        run_stage(job, "preprocess", _cfg())

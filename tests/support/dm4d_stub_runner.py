@@ -1,4 +1,8 @@
-"""Stub stages for tests: the runner's signature and behaviour without the algorithm.
+"""A stand-in stage runner for the worker and service tests (``worker.runner``'s seam).
+
+Workers load it by dotted path: ``DM4D_STAGE_RUNNER=dm4d_stub_runner:RUNNER`` with this
+folder on ``PYTHONPATH`` (``tests/conftest.py`` puts it there for every test and the
+processes they start). It ships in no package.
 
 ``run_stage(job_dir, stage, config, *, sink, should_stop)`` works like
 ``pipeline.runner.run_stage``: it skips a stage whose manifest matches (config hash and
@@ -136,3 +140,32 @@ def run_stage(
     if sink is not None:
         sink.stage_finished(stage, False, time.monotonic() - t0)
     return stage_dir
+
+
+class FuncRunner:
+    """The runner object ``worker.runner.load_runner`` gets (``RUNNER``: the stub stages,
+    every stage present, nothing deterministic, ``StubInterrupted`` the checkpointed stop);
+    tests that intercept a stage wrap their own ``fn`` and choose ``deterministic`` error
+    types and the stages it lacks."""
+
+    interrupted: tuple[type[BaseException], ...] = (StubInterrupted,)
+
+    def __init__(
+        self,
+        fn: Callable[..., Path] = run_stage,
+        deterministic: tuple[type[BaseException], ...] = (),
+        missing: tuple[str, ...] = (),
+    ) -> None:
+        self.fn = fn
+        self.deterministic = deterministic
+        self.missing = missing
+
+    def run_stage(self, job_dir: Path, stage: str, config: Any, **kw: Any) -> Path:
+        return self.fn(job_dir, stage, config, **kw)
+
+    def has_stage(self, stage: str) -> bool:
+        return stage in STAGE_ORDER and stage not in self.missing
+
+
+RUNNER = FuncRunner()
+SPEC = "dm4d_stub_runner:RUNNER"  # the DM4D_STAGE_RUNNER value that loads it

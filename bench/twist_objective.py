@@ -94,7 +94,7 @@ def main() -> int:
         )
     dev = torch.device("cpu")
     rest = dyn.RestModel(ref, graph, cfg, dev)
-    objective = dyn._Objective(rest, pre, cfg, dev, tracks)
+    objective = dyn.Objective(rest, pre, cfg, dev, tracks)
     g = graph.node_positions.double().numpy()
     n_nodes = g.shape[0]
     faces = rest.faces.numpy()

@@ -22,7 +22,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api_schema.errors import ErrorCode
 from api_schema.store import Keys
-from service import events_api, jobs_api, ops_api
+from service import artifacts_api, events_api, jobs_api, ops_api
 from service.auth import KeyRing
 from service.errors import ApiError, error_response, install_error_handlers
 from service.metrics import Metrics
@@ -134,6 +134,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         return error_response(ApiError(ErrorCode.not_ready, "redis timed out", {"error": str(exc)}))
 
     app.include_router(jobs_api.router)
+    app.include_router(artifacts_api.router)
     app.include_router(events_api.router)
     app.include_router(ops_api.router)
     if settings.dashboard and DASHBOARD_DIR.is_dir():

@@ -1,11 +1,11 @@
-"""``/v1/jobs``: create (multipart upload), read, list, cancel, retry, delete, artifacts."""
+"""``/v1/jobs``: create (multipart upload), read, list, cancel, retry, delete (the
+artifact routes are ``service.artifacts_api``)."""
 
 from __future__ import annotations
 
 import hashlib
 import logging
 import os
-import re
 import shutil
 from pathlib import Path
 from typing import Annotated
@@ -15,7 +15,6 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from api_schema import (
-    ArtifactList,
     ArtifactPublic,
     ErrorBody,
     InputInfo,
@@ -33,7 +32,6 @@ from service import queueing
 from service.auth import Owner
 from service.errors import ApiError
 from service.probe import ProbeResult, probe_upload, unpack_frames
-from service.ranges import file_response
 from service.state import AppState, app_state
 from service.uploads import receive_upload
 
@@ -42,7 +40,6 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 IDEMPOTENCY_TTL_S = 24 * 3600
 MAX_LIST_SCAN = 2000  # records examined per list request when filtering by state
-ARTIFACT_NAME_RE = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9._-]*(/[A-Za-z0-9_-][A-Za-z0-9._-]*){0,7}$")
 
 
 def error_responses(*codes: ErrorCode) -> dict[int | str, dict[str, object]]:
@@ -493,54 +490,3 @@ async def delete_job(rec: OwnedJob, st: State) -> Response:
     await st.store.delete(rec)
     await run_in_threadpool(shutil.rmtree, st.settings.jobs_dir / rec.id, True)
     return Response(status_code=204)
-
-
-@router.get(
-    "/{job_id}/artifacts",
-    response_model=ArtifactList,
-    summary="List the files the job's stages produced",
-    responses=error_responses(ErrorCode.job_not_found),
-)
-async def list_artifacts(rec: OwnedJob, st: State) -> ArtifactList:
-    return ArtifactList(items=await st.store.artifacts(rec.id, f"/v1/jobs/{rec.id}"))
-
-
-def resolve_artifact(jobs_dir: Path, job_id: str, name: str) -> Path:
-    """The file of artifact ``name`` inside the job folder. Rejects names that are not
-    plain relative paths and any path that resolves outside the folder (symlinks too)."""
-    if not ARTIFACT_NAME_RE.match(name) or any(p in ("..", ".") for p in name.split("/")):
-        raise ApiError(ErrorCode.invalid_artifact_name, "invalid artifact name", {"name": name})
-    root = (jobs_dir / job_id).resolve()
-    path = (root / name).resolve()
-    if not path.is_relative_to(root) or path == root:
-        raise ApiError(ErrorCode.invalid_artifact_name, "invalid artifact name", {"name": name})
-    if not path.is_file():
-        raise ApiError(ErrorCode.artifact_not_found, f"no artifact {name!r}", {"name": name})
-    return path
-
-
-@router.get(
-    "/{job_id}/artifacts/{name:path}",
-    summary="Download an artifact (supports HTTP Range requests)",
-    response_class=Response,
-    responses={
-        200: {"content": {"application/octet-stream": {}}, "description": "the file"},
-        206: {"content": {"application/octet-stream": {}}, "description": "the requested range"},
-        **error_responses(
-            ErrorCode.job_not_found,
-            ErrorCode.artifact_not_found,
-            ErrorCode.invalid_artifact_name,
-            ErrorCode.range_not_satisfiable,
-        ),
-    },
-)
-async def download_artifact(
-    name: str,
-    rec: OwnedJob,
-    st: State,
-    range_header: Annotated[str | None, Header(alias="Range")] = None,
-) -> Response:
-    path = resolve_artifact(st.settings.jobs_dir, rec.id, name)
-    if not await st.store.has_artifact(rec.id, name):
-        raise ApiError(ErrorCode.artifact_not_found, f"no artifact {name!r}", {"name": name})
-    return file_response(path, range_header)

@@ -33,6 +33,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
+from pipeline import fileio
 from pipeline.config import STAGES, PipelineConfig
 from pipeline.deform.errors import DeformError
 from pipeline.export.errors import ExportError
@@ -44,7 +45,6 @@ from pipeline.stages.context import (
     NullSink,
     ProgressSink,
     StageContext,
-    atomic_write_bytes,
 )
 from pipeline.stages.errors import BadJobFolder, MissingStageOutput, StageFailed, StageUnavailable
 from pipeline.structures.containers import StructureError
@@ -156,7 +156,7 @@ def code_version() -> str:
 
 # -- job folder ---------------------------------------------------------------------------
 def _write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes((json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), path)
+    fileio.atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
 def read_manifest(stage_dir: Path) -> dict | None:

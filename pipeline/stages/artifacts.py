@@ -20,10 +20,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from pipeline import fileio
 from pipeline.conventions import reference_camera
 from pipeline.conventions.cameras import OrbitCamera
-from pipeline.stages.context import atomic_write_bytes
-from pipeline.structures import SurfaceGaussians, TriMesh, VideoFrames
+from pipeline.stages.errors import DynamicStageError
+from pipeline.structures import Gaussians, SurfaceGaussians, TriMesh, VideoFrames
 
 
 @dataclass(frozen=True)
@@ -95,15 +96,15 @@ class RefineResult:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes((json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), Path(path))
+    fileio.atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
-def _save_npz(path: Path, **arrays: Any) -> None:
+def _save_npz(path: Path, compressed: bool = True, **arrays: Any) -> None:
     import io
 
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(buf.getvalue(), Path(path))
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    fileio.atomic_write_bytes(path, buf.getvalue())
 
 
 def to_uint8(x: np.ndarray) -> np.ndarray:
@@ -122,7 +123,7 @@ def write_png(path: Path, img: np.ndarray) -> None:
     ok, data = cv2.imencode(".png", np.ascontiguousarray(a))
     if not ok:
         raise OSError(f"could not encode {path}")
-    atomic_write_bytes(data.tobytes(), Path(path))
+    fileio.atomic_write_bytes(path, data.tobytes())
 
 
 # -- preprocess ---------------------------------------------------------------------------
@@ -176,7 +177,7 @@ def save_mesh(mesh: TriMesh, stage_dir: Path, stem: str = "mesh") -> None:
     data = tm.export(file_type="ply")
     if not isinstance(data, bytes):
         raise TypeError(f"trimesh returned {type(data).__name__} for a PLY export")
-    atomic_write_bytes(data, Path(stage_dir) / f"{stem}.ply")
+    fileio.atomic_write_bytes(Path(stage_dir) / f"{stem}.ply", data)
 
 
 def load_mesh(stage_dir: Path, stem: str = "mesh") -> TriMesh:
@@ -241,3 +242,91 @@ def load_refine(stage_dir: Path) -> RefineResult:
     metrics = json.loads((stage_dir / "metrics.json").read_text())
     gaussians = load_surface_gaussians(stage_dir / "surface_gaussians.npz")
     return RefineResult(load_mesh(stage_dir), gaussians, metrics)
+
+
+# -- dynamic ------------------------------------------------------------------------------
+DYNAMIC_RESULT_NAME = "result.npz"
+
+
+@dataclass(frozen=True)
+class DynamicResult:
+    """The learned motion for all T frames (arrays are numpy, float32)."""
+
+    rest_mesh: TriMesh  # the refined mesh (rest pose = frame 0 geometry), with vert_colors
+    gaussians: SurfaceGaussians  # the frozen refined binding (appearance)
+    times: np.ndarray  # [T] tau per frame
+    fps: float
+    verts: np.ndarray  # [T, V, 3] deformed vertices per frame
+    vert_rot_log: np.ndarray  # [T, V, 3] skinning rotation R_v (axis-angle)
+    gs_means: np.ndarray  # [T, N, 3] deformed Gaussian centres
+    gs_quats_wxyz: np.ndarray  # [T, N, 4] deformed Gaussian world orientations (unit)
+    gs_scales: np.ndarray  # [T, N, 3] deformed Gaussian scales
+    gs_opacities: np.ndarray  # [N] linear 0..1 (frozen)
+    gs_colors: np.ndarray  # [N, 3] RGB in [0, 1] (frozen)
+    metrics: dict  # ref_psnr per frame/mean, losses, seconds, ...
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.verts.shape[0])
+
+    def frame_gaussians(self, i: int) -> Gaussians:
+        """Renderer input of frame ``i`` (CPU float32 tensors)."""
+        return Gaussians(
+            torch.from_numpy(self.gs_means[i]),
+            torch.from_numpy(self.gs_quats_wxyz[i]),
+            torch.from_numpy(self.gs_scales[i]),
+            torch.from_numpy(self.gs_opacities),
+            torch.from_numpy(self.gs_colors),
+        )
+
+
+def save_dynamic(result: DynamicResult, stage_dir: Path) -> None:
+    """``result.npz`` (everything but the metrics, uncompressed) and ``metrics.json``."""
+    m, sg = result.rest_mesh, result.gaussians
+    arrays: dict[str, np.ndarray] = {
+        "times": result.times.astype(np.float32),
+        "fps": np.asarray(result.fps, np.float64),
+        "verts": result.verts,
+        "vert_rot_log": result.vert_rot_log,
+        "gs_means": result.gs_means,
+        "gs_quats_wxyz": result.gs_quats_wxyz,
+        "gs_scales": result.gs_scales,
+        "gs_opacities": result.gs_opacities,
+        "gs_colors": result.gs_colors,
+        "rest_verts": m.verts.detach().cpu().float().numpy(),
+        "faces": m.faces.detach().cpu().numpy().astype(np.int64),
+        **surface_gaussians_arrays(sg, prefix="sg_"),
+    }
+    if m.vert_colors is not None:
+        arrays["vert_colors"] = m.vert_colors.detach().cpu().float().numpy()
+    _save_npz(Path(stage_dir) / DYNAMIC_RESULT_NAME, compressed=False, **arrays)
+    write_json(Path(stage_dir) / "metrics.json", result.metrics)
+
+
+def load_dynamic(stage_dir: Path) -> DynamicResult:
+    """Read ``result.npz`` (+ ``metrics.json``) of a finished dynamic stage."""
+    stage_dir = Path(stage_dir)
+    path = stage_dir / DYNAMIC_RESULT_NAME
+    if not path.is_file():
+        raise DynamicStageError(f"no dynamic result at {path}")
+    with np.load(path, allow_pickle=False) as z:
+        a = {k: z[k] for k in z.files}
+    colors = torch.from_numpy(a["vert_colors"]) if "vert_colors" in a else None
+    mesh = TriMesh(torch.from_numpy(a["rest_verts"]), torch.from_numpy(a["faces"]), colors)
+    sg = surface_gaussians_from_arrays(a, prefix="sg_")
+    metrics_path = stage_dir / "metrics.json"
+    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
+    return DynamicResult(
+        rest_mesh=mesh,
+        gaussians=sg,
+        times=a["times"],
+        fps=float(a["fps"]),
+        verts=a["verts"],
+        vert_rot_log=a["vert_rot_log"],
+        gs_means=a["gs_means"],
+        gs_quats_wxyz=a["gs_quats_wxyz"],
+        gs_scales=a["gs_scales"],
+        gs_opacities=a["gs_opacities"],
+        gs_colors=a["gs_colors"],
+        metrics=metrics,
+    )

@@ -4,9 +4,13 @@ The runner builds one :class:`StageContext` per stage run; the classes here are 
 by :mod:`pipeline.runner`, which is where callers should import them from. They live in the
 stages layer because stage code uses them and must not import the runner above it.
 
-Checkpoints are atomic (temporary file in the same folder, fsync, ``os.replace``) and carry
-the stage's fingerprint (config hash, input hashes, code version): a checkpoint left by a
-different configuration is ignored rather than resumed.
+Checkpoints are atomic (:mod:`pipeline.fileio`: temporary file in the same folder, fsync,
+``os.replace``) and carry the stage's fingerprint (config hash, input hashes, code version):
+a checkpoint left by a different configuration is ignored rather than resumed.
+
+The progress events and sinks live in :mod:`pipeline.stages.progress`, the training-loop
+helpers (LR schedule, RNG state) in :mod:`pipeline.stages.training`; both are re-exported
+here.
 """
 
 from __future__ import annotations
@@ -14,81 +18,39 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
-import numpy as np
 import torch
 
 from pipeline import fileio
+from pipeline.stages.progress import (
+    CollectingSink,
+    NullSink,
+    Progress,
+    ProgressSink,
+    preview_png,
+)
+from pipeline.stages.training import lr_factor, restore_rng_state, rng_state
+
+__all__ = [
+    "CHECKPOINT_NAME",
+    "CollectingSink",
+    "NullSink",
+    "Progress",
+    "ProgressSink",
+    "StageContext",
+    "StageInterrupted",
+    "atomic_torch_save",
+    "lr_factor",
+    "preview_png",
+    "restore_rng_state",
+    "rng_state",
+]
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "checkpoint.pt"
-
-
-@dataclass(frozen=True)
-class Progress:
-    """One progress report of a running stage."""
-
-    stage: str
-    step: int
-    total: int
-    losses: dict[str, float]
-    eta_s: float | None = None
-    preview_png: bytes | None = None  # small PNG, optional
-
-
-@runtime_checkable
-class ProgressSink(Protocol):
-    """Receives stage events; the CLI draws a bar, the worker publishes them."""
-
-    def stage_started(self, stage: str, resumed_from_step: int) -> None: ...
-
-    def progress(self, p: Progress) -> None: ...
-
-    def stage_finished(self, stage: str, skipped: bool, seconds: float) -> None: ...
-
-    def log(self, stage: str, message: str) -> None: ...
-
-
-class NullSink:
-    """Drops every event."""
-
-    def stage_started(self, stage: str, resumed_from_step: int) -> None:
-        pass
-
-    def progress(self, p: Progress) -> None:
-        pass
-
-    def stage_finished(self, stage: str, skipped: bool, seconds: float) -> None:
-        pass
-
-    def log(self, stage: str, message: str) -> None:
-        pass
-
-
-@dataclass
-class CollectingSink:
-    """Keeps every event in lists (for tests and for callers that summarise a run)."""
-
-    started: list[tuple[str, int]] = field(default_factory=list)
-    reports: list[Progress] = field(default_factory=list)
-    finished: list[tuple[str, bool, float]] = field(default_factory=list)
-    messages: list[tuple[str, str]] = field(default_factory=list)
-
-    def stage_started(self, stage: str, resumed_from_step: int) -> None:
-        self.started.append((stage, resumed_from_step))
-
-    def progress(self, p: Progress) -> None:
-        self.reports.append(p)
-
-    def stage_finished(self, stage: str, skipped: bool, seconds: float) -> None:
-        self.finished.append((stage, skipped, seconds))
-
-    def log(self, stage: str, message: str) -> None:
-        self.messages.append((stage, message))
 
 
 class StageInterrupted(Exception):
@@ -236,76 +198,6 @@ class StageContext:
         self.sink.progress(Progress(self.stage, int(step), int(total), clean, eta, preview_png))
 
 
-def lr_factor(step: int, total: int, final: float) -> float:
-    """Learning-rate factor of a training loop: exponential decay from 1 to ``final`` over
-    the run (stateless, so a resumed run is exact)."""
-    return 1.0 if total <= 1 else final ** (step / (total - 1))
-
-
-def preview_png(rgb: torch.Tensor, max_side: int = 128) -> bytes:
-    """A progress preview: an [H, W, 3] image in [0, 1] as PNG bytes, at most ``max_side``
-    pixels on its longer side (b"" if encoding fails)."""
-    import cv2
-
-    img = np.asarray((rgb.detach().clamp(0, 1).cpu().numpy() * 255).round(), np.uint8)
-    h, w = img.shape[:2]
-    s = min(1.0, max_side / max(h, w))
-    if s < 1:
-        size = (max(1, round(w * s)), max(1, round(h * s)))
-        img = np.asarray(cv2.resize(img, size, interpolation=cv2.INTER_AREA), np.uint8)
-    ok, data = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
-    return data.tobytes() if ok else b""
-
-
-def atomic_write_bytes(data: bytes, path: Path) -> None:
-    """Write ``data`` to ``path`` atomically (``pipeline.fileio``)."""
-    fileio.atomic_write_bytes(path, data)
-
-
 def atomic_torch_save(obj: Any, path: Path) -> None:
     """``torch.save`` to ``path`` atomically (``pipeline.fileio``)."""
     fileio.atomic_write(path, lambda fh: torch.save(obj, fh))
-
-
-def rng_state(np_rng: np.random.Generator, torch_gen: torch.Generator | None = None) -> dict:
-    """RNG state as checkpoint-safe values (tensors, ints, strings): the stage's own
-    generators plus torch's and numpy's global ones."""
-    legacy: Any = np.random.get_state()
-    out: dict[str, Any] = {
-        "torch_global": torch.get_rng_state(),
-        "numpy_global": {
-            "kind": str(legacy[0]),
-            "keys": torch.from_numpy(np.asarray(legacy[1], dtype=np.int64)),
-            "pos": int(legacy[2]),
-            "has_gauss": int(legacy[3]),
-            "cached": float(legacy[4]),
-        },
-        "numpy_gen": _to_plain(np_rng.bit_generator.state),
-    }
-    if torch_gen is not None:
-        out["torch_gen"] = torch_gen.get_state()
-    return out
-
-
-def restore_rng_state(
-    state: dict, np_rng: np.random.Generator, torch_gen: torch.Generator | None = None
-) -> None:
-    """Inverse of :func:`rng_state`."""
-    torch.set_rng_state(state["torch_global"])
-    g = state["numpy_global"]
-    np.random.set_state(
-        (g["kind"], g["keys"].numpy().astype(np.uint32), g["pos"], g["has_gauss"], g["cached"])
-    )
-    np_rng.bit_generator.state = state["numpy_gen"]
-    if torch_gen is not None and "torch_gen" in state:
-        torch_gen.set_state(state["torch_gen"])
-
-
-def _to_plain(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _to_plain(v) for k, v in x.items()}
-    if isinstance(x, np.ndarray):
-        return torch.from_numpy(x.copy())
-    if isinstance(x, np.integer):
-        return int(x)
-    return x

@@ -26,77 +26,85 @@ Artifacts (``<job>/dynamic/``): ``result.npz`` (all T frames, see :class:`Dynami
 from __future__ import annotations
 
 import dataclasses
-import io
-import json
 import logging
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from jaxtyping import Float, Int
 from torch import Tensor
 
 from pipeline.config import DynamicConfig, PipelineConfig
 from pipeline.conventions.cameras import project_points
-from pipeline.deform import (
-    DeformationNetwork,
-    DeformError,
-    DeformNetConfig,
-    GraphConfig,
-    build_deformation_graph,
-    deform_surface_gaussians,
-    load_graph,
-    save_graph,
-    skin,
-)
-from pipeline.deform.gaussians import DeformedGaussians
-from pipeline.deform.skinning import SkinnedVertices
-from pipeline.geometry.binding import surface_gaussians_to_gaussians
-from pipeline.geometry.mesh_ops import unique_edges
-from pipeline.losses.arap import ArapWeights, arap_energy, arap_weights
-from pipeline.losses.image import mask_iou, mask_l2, psnr, rgb_l2
-from pipeline.losses.mesh_reg import face_pairs, normal_consistency
-from pipeline.losses.tracks import depth_visible, edge_strain, surface_points, track_loss
+from pipeline.deform import DeformationNetwork, DeformNetConfig
+from pipeline.losses.image import mask_iou, psnr
 from pipeline.render import render
 from pipeline.stages.artifacts import (
+    DYNAMIC_RESULT_NAME as RESULT_NAME,
+)
+from pipeline.stages.artifacts import (
+    DynamicResult,
     PreprocessResult,
     RefineResult,
-    surface_gaussians_arrays,
-    surface_gaussians_from_arrays,
-    write_json,
     write_png,
 )
+from pipeline.stages.artifacts import load_dynamic as load
+from pipeline.stages.artifacts import save_dynamic as save_result
 from pipeline.stages.context import (
     StageContext,
     StageInterrupted,
     atomic_torch_save,
-    atomic_write_bytes,
     lr_factor,
     restore_rng_state,
     rng_state,
 )
-from pipeline.stages.errors import GuidanceUnavailable, PipelineError
+from pipeline.stages.dynamic_model import (
+    GRAPH_NAME,
+    RestModel,
+    build_or_load_graph,
+    graph_config,
+    network_config,
+)
+from pipeline.stages.dynamic_objective import (
+    Objective,
+    TrackTargets,
+    frame_window,
+    relift_steps,
+    sample_frames,
+)
+from pipeline.stages.errors import DynamicStageError, GuidanceUnavailable
 from pipeline.stages.refine import resolve_device
 from pipeline.stages.tracks import TracksResult
-from pipeline.structures import DeformationGraph, Gaussians, SurfaceGaussians, TriMesh
+from pipeline.structures import Gaussians, TriMesh
+
+__all__ = [  # the stage's API, and the parts its tests and benchmarks reach for
+    "GRAPH_NAME",
+    "RESULT_NAME",
+    "DynamicResult",
+    "DynamicStageError",
+    "Inputs",
+    "Objective",
+    "RestModel",
+    "TrackTargets",
+    "build_or_load_graph",
+    "frame_window",
+    "graph_config",
+    "load",
+    "load_network",
+    "network_config",
+    "relift_steps",
+    "run",
+    "sample_frames",
+    "save_result",
+]
 
 log = logging.getLogger(__name__)
 
-RESULT_NAME = "result.npz"
-GRAPH_NAME = "graph.npz"
 NET_NAME = "net.pt"
 RENDER_DIR = "ref_render"
 WHITE = (1.0, 1.0, 1.0)
 EVAL_CHUNK = 8  # frames deformed at once when writing the result (bounds memory)
-
-
-class DynamicStageError(PipelineError):
-    """The dynamic stage cannot run on its inputs (e.g. a mesh too small for a graph)."""
-
-    code = "dynamic_failed"
 
 
 @dataclass(frozen=True)
@@ -104,437 +112,6 @@ class Inputs:
     preprocess: PreprocessResult
     refine: RefineResult
     tracks: TracksResult
-
-
-@dataclass(frozen=True)
-class DynamicResult:
-    """The learned motion for all T frames (arrays are numpy, float32)."""
-
-    rest_mesh: TriMesh  # the refined mesh (rest pose = frame 0 geometry), with vert_colors
-    gaussians: SurfaceGaussians  # the frozen refined binding (appearance)
-    times: np.ndarray  # [T] tau per frame
-    fps: float
-    verts: np.ndarray  # [T, V, 3] deformed vertices per frame
-    vert_rot_log: np.ndarray  # [T, V, 3] skinning rotation R_v (axis-angle)
-    gs_means: np.ndarray  # [T, N, 3] deformed Gaussian centres
-    gs_quats_wxyz: np.ndarray  # [T, N, 4] deformed Gaussian world orientations (unit)
-    gs_scales: np.ndarray  # [T, N, 3] deformed Gaussian scales
-    gs_opacities: np.ndarray  # [N] linear 0..1 (frozen)
-    gs_colors: np.ndarray  # [N, 3] RGB in [0, 1] (frozen)
-    metrics: dict  # ref_psnr per frame/mean, losses, seconds, ...
-
-    @property
-    def n_frames(self) -> int:
-        return int(self.verts.shape[0])
-
-    def frame_gaussians(self, i: int) -> Gaussians:
-        """Renderer input of frame ``i`` (CPU float32 tensors)."""
-        return Gaussians(
-            torch.from_numpy(self.gs_means[i]),
-            torch.from_numpy(self.gs_quats_wxyz[i]),
-            torch.from_numpy(self.gs_scales[i]),
-            torch.from_numpy(self.gs_opacities),
-            torch.from_numpy(self.gs_colors),
-        )
-
-
-# -- configuration ------------------------------------------------------------------------
-def graph_config(cfg: DynamicConfig, seed: int) -> GraphConfig:
-    return GraphConfig(n_nodes=cfg.n_nodes, k=cfg.k, metric=cfg.graph, seed=seed)
-
-
-def network_config(cfg: DynamicConfig) -> DeformNetConfig:
-    return DeformNetConfig(
-        width=cfg.width,
-        depth=cfg.depth,
-        skips=tuple(cfg.skips),
-        pos_freqs=cfg.pos_freqs,
-        time_freqs=cfg.time_freqs,
-        eta_bias_init=cfg.eta_bias_init,
-    )
-
-
-def build_or_load_graph(
-    mesh: TriMesh, config: GraphConfig, path: Path
-) -> tuple[DeformationGraph, bool]:
-    """The cached graph at ``path`` if it was built for this mesh and config, else a new one
-    (written to ``path``). Returns (graph, loaded_from_cache)."""
-    if path.is_file():
-        try:
-            return load_graph(path, mesh=mesh, config=config), True
-        except DeformError as exc:
-            log.info("rebuilding the deformation graph: %s", exc)
-    try:
-        graph = build_deformation_graph(mesh, config)
-    except DeformError as exc:
-        raise DynamicStageError(f"cannot build the deformation graph: {exc}") from exc
-    save_graph(path, graph, config=config, mesh=mesh)
-    return graph, False
-
-
-# -- the fixed part of the problem --------------------------------------------------------
-class RestModel:
-    """Rest-pose quantities computed once: mesh, graph, Gaussian binding, loss weights."""
-
-    def __init__(
-        self,
-        refine: RefineResult,
-        graph: DeformationGraph,
-        cfg: DynamicConfig,
-        device: torch.device,
-    ) -> None:
-        mesh, sg = refine.mesh, refine.gaussians
-        self.cfg = cfg
-        self.mode = cfg.skinning
-        self.verts: Float[Tensor, "V 3"] = mesh.verts.detach().float().to(device)
-        self.faces: Int[Tensor, "F 3"] = mesh.faces.long().to(device)
-        self.graph = DeformationGraph(
-            node_positions=graph.node_positions.float().to(device),
-            node_vertex=graph.node_vertex.to(device),
-            neighbors=graph.neighbors.to(device),
-            weights=graph.weights.float().to(device),
-            metric=graph.metric,
-        )
-        self.face_index = sg.face_index.long().to(device)
-        self.barycentrics = sg.barycentrics.float().to(device)
-        sg_dev = SurfaceGaussians(
-            self.face_index,
-            self.barycentrics,
-            sg.inplane_angle.float().to(device),
-            sg.log_scales.float().to(device),
-            sg.opacity_logit.float().to(device),
-            sg.colors.float().to(device),
-            thickness=sg.thickness,
-        )
-        rest = surface_gaussians_to_gaussians(self.verts, self.faces, sg_dev)
-        self.rest_gaussians = Gaussians(
-            rest.means.detach(),
-            rest.quats_wxyz.detach(),
-            rest.scales.detach(),
-            rest.opacities.detach(),
-            rest.colors.detach().clamp(0.0, 1.0),  # frozen appearance, as exported
-        )
-        self.arap: ArapWeights | None = None
-        if cfg.arap and cfg.w_arap > 0:
-            self.arap = arap_weights(self.verts, self.faces, mode=cfg.arap_cotangent).to(device)
-        self.pairs = face_pairs(self.faces)
-        e = unique_edges(self.faces)
-        mean_edge = float((self.verts[e[:, 0]] - self.verts[e[:, 1]]).norm(dim=-1).mean())
-        self.mean_edge = mean_edge
-        self.nc_scale = (cfg.normal_edge_ref / mean_edge) ** 2 if mean_edge > 0 else 1.0
-        self.edges = e.to(device)
-        self.rest_edge_len = (self.verts[e[:, 0]] - self.verts[e[:, 1]]).norm(dim=-1)
-        # Rest depth along the reference rays (``DynamicConfig.rest_depth``): one offset per
-        # node, blended to the vertices with the graph weights, each vertex moving along
-        # the ray from the reference camera through it, so frame 0 looks the same.
-        # ``rest_depth_scale``: one log-scale of the depth relief instead, about the middle
-        # of the mesh's depth range along the same rays (the static stage's inflation guesses
-        # a round section; a flat bar is ~2x shallower, and only the motion can tell).
-        self.rest_depth: torch.nn.Parameter | None = None
-        self.depth_log_scale: torch.nn.Parameter | None = None
-        if cfg.rest_depth or cfg.rest_depth_scale:
-            from pipeline.conventions import reference_camera
-
-            centre = torch.as_tensor(
-                reference_camera(64).position, dtype=torch.float32, device=device
-            )
-            ray = self.verts - centre
-            self.ray_depth = ray.norm(dim=-1)
-            self.rays = ray / self.ray_depth[:, None]
-            self.depth_mid = 0.5 * (self.ray_depth.min() + self.ray_depth.max())
-        if cfg.rest_depth:
-            self.rest_depth = torch.nn.Parameter(
-                torch.zeros(self.graph.node_positions.shape[0], device=device)
-            )
-        if cfg.rest_depth_scale:
-            self.depth_log_scale = torch.nn.Parameter(torch.zeros((), device=device))
-
-    @property
-    def learns_shape(self) -> bool:
-        return self.rest_depth is not None or self.depth_log_scale is not None
-
-    def rest_shape(self) -> tuple[Float[Tensor, "V 3"], DeformationGraph]:
-        """The rest vertices and graph, with the learned depth offsets applied (computed once
-        per step by the caller and passed on: it is differentiable in the offsets)."""
-        if not self.learns_shape:
-            return self.verts, self.graph
-        g = self.graph
-        v = self.verts
-        if self.rest_depth is not None:
-            dv = (g.weights * self.rest_depth[g.neighbors]).sum(-1)
-            v = v + dv[:, None] * self.rays
-        if self.depth_log_scale is not None:
-            d = self.ray_depth
-            scaled = self.depth_mid + torch.exp(self.depth_log_scale) * (d - self.depth_mid)
-            v = v + (scaled - d)[:, None] * self.rays
-        moved = DeformationGraph(
-            node_positions=v[g.node_vertex],
-            node_vertex=g.node_vertex,
-            neighbors=g.neighbors,
-            weights=g.weights,
-            metric=g.metric,
-        )
-        return v, moved
-
-    def rest_edge_lengths(self, rest_verts: Tensor) -> Tensor:
-        """Edge lengths of ``rest_verts`` (the stored ones while the rest shape is fixed)."""
-        if not self.learns_shape:
-            return self.rest_edge_len
-        e = self.edges
-        return (rest_verts[e[:, 0]] - rest_verts[e[:, 1]]).norm(dim=-1)
-
-    def arap_at(self, rest_verts: Tensor) -> ArapWeights | None:
-        """The ARAP rest data for ``rest_verts`` (same cotangent weights)."""
-        if self.arap is None or not self.learns_shape:
-            return self.arap
-        i, j = self.arap.edges[:, 0], self.arap.edges[:, 1]
-        d = rest_verts[i] - rest_verts[j]
-        norm = 2.0 * (self.arap.weights * (d * d).sum(-1)).sum()
-        return dataclasses.replace(self.arap, rest_edges=d, normaliser=norm)
-
-    @property
-    def n_gaussians(self) -> int:
-        return self.rest_gaussians.n
-
-    def deform(
-        self,
-        net: DeformationNetwork,
-        taus: Float[Tensor, " T"],
-        shape: tuple[Tensor, DeformationGraph] | None = None,
-    ) -> tuple[SkinnedVertices, DeformedGaussians]:
-        """Skinned vertices and Gaussians at ``taus``; ``shape`` is ``rest_shape()`` when
-        the caller already has it."""
-        tf = net(self.graph.node_positions, taus)  # Ψ sees the refined node positions
-        verts, graph = shape if shape is not None else self.rest_shape()
-        sk = skin(verts, graph, tf, self.mode)
-        g = self.rest_gaussians
-        dg = deform_surface_gaussians(
-            sk, self.faces, self.face_index, self.barycentrics, g.quats_wxyz, g.scales
-        )
-        return sk, dg
-
-    def frame_gaussians(self, dg: DeformedGaussians, i: int) -> Gaussians:
-        g = self.rest_gaussians
-        return Gaussians(dg.means[i], dg.quats_wxyz[i], dg.scales[i], g.opacities, g.colors)
-
-
-def _resize_targets(rgb: np.ndarray, masks: np.ndarray, res: int) -> tuple[np.ndarray, np.ndarray]:
-    import cv2
-
-    if rgb.shape[1] == res:
-        return rgb, masks
-    interp = cv2.INTER_AREA if rgb.shape[1] > res else cv2.INTER_LINEAR
-    out_rgb = np.stack([cv2.resize(x, (res, res), interpolation=interp) for x in rgb])
-    out_m = np.stack([cv2.resize(x, (res, res), interpolation=interp) for x in masks])
-    return out_rgb.astype(np.float32), np.clip(out_m, 0, 1).astype(np.float32)
-
-
-def frame_window(step: int, total: int, n_frames: int, cfg: DynamicConfig) -> int:
-    """How many of the first frames the sampler may draw from at ``step`` (the curriculum:
-    grows linearly over ``time_warmup · total`` steps from ``frames_per_step`` to all)."""
-    lo = min(n_frames, max(cfg.frames_per_step, 2))
-    if cfg.time_warmup <= 0 or total <= 0:
-        return n_frames
-    frac = min(1.0, (step + 1) / (cfg.time_warmup * total))
-    return max(lo, min(n_frames, math.ceil(frac * n_frames)))
-
-
-def sample_frames(rng: np.random.Generator, window: int, k: int) -> np.ndarray:
-    """``k`` distinct frame indices among the first ``window`` (all of them if fewer)."""
-    if window <= k:
-        return np.arange(window)
-    return np.sort(rng.choice(window, size=k, replace=False))
-
-
-class _TrackTargets:
-    """The lifted tracks as tensors at the training resolution.
-
-    Reference tracks are lifted once, on the rest mesh (the tracks stage). Tracks re-seeded
-    on a later frame s have no rest-mesh point; :meth:`relift` gives them one through the
-    current motion estimate: the skinned mesh at frame s is picked at the track's pixel
-    there, and since a face and barycentrics name the same surface point in every pose,
-    the track then constrains the motion from s on like any other."""
-
-    def __init__(self, tracks: TracksResult, rest: RestModel, res: int, device) -> None:
-        self.src = tracks
-        self.rest = rest
-        self.device = device
-        self.scale = res / float(tracks.resolution)
-        self.face = tracks.face.copy()  # -1 = not lifted
-        self.bary = tracks.bary.copy()
-        self._build()
-
-    def _build(self) -> None:
-        tracks, device = self.src, self.device
-        keep = np.nonzero(self.face >= 0)[0]
-        self.n = len(keep)
-        self.tri = self.rest.faces[torch.as_tensor(self.face[keep], device=device)]  # [M, 3]
-        self.bary_t = torch.as_tensor(self.bary[keep], dtype=torch.float32, device=device)
-        xy = tracks.xy[:, keep] * self.scale
-        self.xy = torch.as_tensor(xy, dtype=torch.float32, device=device)
-        w = tracks.confidence[:, keep] * tracks.visible[:, keep]
-        self.weight = torch.as_tensor(w, dtype=torch.float32, device=device)  # [T, M]
-
-    @property
-    def n_relifted(self) -> int:
-        return int(((self.src.start > 0) & (self.face >= 0)).sum())
-
-    @torch.no_grad()
-    def relift(self, verts_at: dict[int, Tensor]) -> None:
-        """Lift every re-seeded track through ``verts_at[s]`` (skinned vertices [V, 3] at its
-        start frame s), replacing earlier re-lifts."""
-        from pipeline.conventions import reference_camera
-        from pipeline.stages.tracks import pick_surface
-
-        tracks = self.src
-        cam = reference_camera(int(tracks.resolution))
-        faces = self.rest.faces.cpu()
-        for s, verts in verts_at.items():
-            ids = np.nonzero(tracks.start == s)[0]
-            if s == 0 or len(ids) == 0:
-                continue
-            f, b = pick_surface(verts.cpu(), faces, cam.viewmat, cam.K, tracks.xy[s, ids])
-            self.face[ids], self.bary[ids] = f, b
-        self._build()
-
-    def state(self) -> dict:
-        """Tensors only (checkpoints are read with ``weights_only``)."""
-        return {
-            "face": torch.from_numpy(self.face.copy()),
-            "bary": torch.from_numpy(self.bary.copy()),
-        }
-
-    def load_state(self, state: dict) -> None:
-        self.face = state["face"].numpy().astype(np.int64)
-        self.bary = state["bary"].numpy().astype(np.float32)
-        self._build()
-
-
-def relift_steps(cfg: DynamicConfig) -> list[int]:
-    """The steps at which re-seeded tracks are lifted through the current motion."""
-    if not (cfg.tracks and cfg.relift):
-        return []
-    return sorted({max(1, round(f * cfg.steps)) for f in cfg.relift_at if 0 < f < 1})
-
-
-class _Objective:
-    """The loss of one step: sampled reference frames + geometric regularisers."""
-
-    def __init__(
-        self,
-        rest: RestModel,
-        pre: PreprocessResult,
-        cfg: DynamicConfig,
-        device,
-        tracks: TracksResult | None = None,
-    ):
-        from pipeline.conventions import reference_camera
-
-        self.rest = rest
-        self.cfg = cfg
-        res = cfg.resolution or pre.record.resolution
-        self.camera = reference_camera(res)
-        rgb, masks = _resize_targets(pre.frames.rgb, pre.frames.masks, res)
-        self.target_rgb = torch.from_numpy(rgb).to(device)
-        self.target_mask = torch.from_numpy(masks).to(device)
-        self.times = torch.from_numpy(np.asarray(pre.frames.times, np.float32)).to(device)
-        fwd = -self.camera.position / np.linalg.norm(self.camera.position)
-        self.view_axis = torch.as_tensor(fwd, dtype=torch.float32, device=device)
-        self.radius = float(pre.record.object_radius)
-        self.res = res
-        self.viewmat = torch.as_tensor(self.camera.viewmat, dtype=torch.float32, device=device)
-        self.K = torch.as_tensor(self.camera.K, dtype=torch.float32, device=device)
-        self.tracks: _TrackTargets | None = None
-        if cfg.tracks and cfg.w_track > 0 and tracks is not None and tracks.lifted.any():
-            if tracks.xy.shape[0] != pre.frames.n_frames:
-                raise DynamicStageError(
-                    f"the tracks cover {tracks.xy.shape[0]} frames, the video "
-                    f"{pre.frames.n_frames}; re-run the tracks stage"
-                )
-            self.tracks = _TrackTargets(tracks, rest, res, device)
-
-    def track_term(self, sk: SkinnedVertices, idx: np.ndarray, outs: list) -> Tensor:
-        """The track loss of the sampled frames (``pipeline.losses.tracks``)."""
-        tt = self.tracks
-        assert tt is not None
-        pts = surface_points(sk.verts, tt.tri, tt.bary_t)  # [F, M, 3]
-        uv, z = project_points(pts, self.viewmat, self.K)
-        sel = torch.as_tensor(idx, dtype=torch.long, device=uv.device)
-        w = tt.weight[sel].clone()
-        tol = self.cfg.track_depth_tol * self.radius
-        for j, out in enumerate(outs):
-            depth = out.expected_depth.detach()[..., 0]
-            alpha = out.alpha.detach()[..., 0]
-            w[j] = w[j] * depth_visible(uv[j].detach(), z[j].detach(), depth, alpha, tol)
-        return track_loss(uv, tt.xy[sel], w, float(self.res), self.cfg.track_huber_px)
-
-    @torch.no_grad()
-    def relift(self, net: DeformationNetwork) -> None:
-        """Re-lift the re-seeded tracks through the motion ``net`` gives now."""
-        tt = self.tracks
-        if tt is None:
-            return
-        starts = sorted(int(s) for s in np.unique(tt.src.start) if s > 0)
-        if not starts:
-            return
-        sel = torch.as_tensor(starts, dtype=torch.long, device=self.times.device)
-        sk, _ = self.rest.deform(net, self.times[sel])
-        tt.relift({s: sk.verts[j] for j, s in enumerate(starts)})
-
-    def __call__(self, net: DeformationNetwork, idx: np.ndarray):
-        cfg, rest = self.cfg, self.rest
-        sel = torch.as_tensor(idx, dtype=torch.long, device=self.times.device)
-        shape = rest.rest_shape()
-        rest_v = shape[0]
-        sk, dg = rest.deform(net, self.times[sel], shape)
-        refs: list[Tensor] = []
-        masks: list[Tensor] = []
-        rgbs: list[Tensor] = []
-        outs = []
-        for j, i in enumerate(idx.tolist()):
-            out = render(rest.frame_gaussians(dg, j), self.camera, WHITE, backend=cfg.backend)
-            refs.append(rgb_l2(out.rgb, self.target_rgb[i]))
-            masks.append(mask_l2(out.alpha, self.target_mask[i]))
-            rgbs.append(out.rgb)
-            outs.append(out)
-        terms: dict[str, Tensor] = {
-            "ref": torch.stack(refs).mean(),
-            "mask": torch.stack(masks).mean(),
-        }
-        total = cfg.w_ref * terms["ref"] + cfg.w_mask * terms["mask"]
-        arap = rest.arap_at(rest_v)
-        if arap is not None:
-            terms["arap"] = arap_energy(
-                arap, sk.verts, sk.rotation_matrices(), cfg.rigidity_robust
-            ).mean()
-            total = total + cfg.w_arap * terms["arap"]
-        if cfg.normal_consistency and cfg.w_normal > 0:
-            nc = [normal_consistency(sk.verts[j], rest.faces, rest.pairs) for j in range(len(idx))]
-            terms["normal"] = torch.stack(nc).mean() * rest.nc_scale
-            total = total + cfg.w_normal * terms["normal"]
-        if self.tracks is not None:
-            terms["track"] = self.track_term(sk, idx, outs)
-            total = total + cfg.w_track * terms["track"]
-        if cfg.w_strain > 0:
-            rest_len = rest.rest_edge_lengths(rest_v)
-            terms["strain"] = edge_strain(sk.verts, rest.edges, rest_len, cfg.rigidity_robust)
-            total = total + cfg.w_strain * terms["strain"]
-        if cfg.w_depth > 0 or cfg.w_depth_mean > 0:
-            dz = (sk.verts - rest_v) @ self.view_axis  # [F, V]
-            if cfg.w_depth > 0:
-                terms["depth"] = (dz * dz).mean() / self.radius**2
-                total = total + cfg.w_depth * terms["depth"]
-            if cfg.w_depth_mean > 0:
-                mean_dz = dz.mean(-1)  # [F]: the whole object's drift along the view axis
-                terms["depth_mean"] = (mean_dz * mean_dz).mean() / self.radius**2
-                total = total + cfg.w_depth_mean * terms["depth_mean"]
-        if rest.rest_depth is not None:
-            dv = rest_v - rest.verts
-            terms["rest_depth"] = (dv * dv).sum(-1).mean() / self.radius**2
-            total = total + cfg.w_rest_depth * terms["rest_depth"]
-        if cfg.skinning == "hybrid":
-            terms["eta"] = sk.eta.detach().mean()  # reported, not a loss
-        return total, terms, rgbs[0]
 
 
 # -- the stage ----------------------------------------------------------------------------
@@ -573,7 +150,7 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
     how = "cached" if cached else f"{graph_s:.1f} s"
     ctx.log(f"graph: {len(graph.node_vertex)} nodes, k={cfg.k}, {graph.metric} ({how})")
     rest = RestModel(ref, graph, cfg, device)
-    objective = _Objective(rest, pre, cfg, device, inputs.tracks)
+    objective = Objective(rest, pre, cfg, device, inputs.tracks)
     if objective.tracks is not None:
         ctx.log(f"track loss on {objective.tracks.n} lifted tracks")
     T = pre.frames.n_frames
@@ -701,7 +278,6 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
         {"config": network_config(cfg).to_dict(), "state_dict": net.state_dict()},
         ctx.stage_dir / NET_NAME,
     )
-    write_json(ctx.stage_dir / "metrics.json", metrics)
     ctx.log(
         f"reference PSNR {metrics['ref_psnr_mean']:.2f} dB over {T} frames "
         f"(rest pose {metrics['rest_psnr_mean']:.2f} dB), mask IoU "
@@ -811,61 +387,6 @@ def _track_errors(result: DynamicResult, tracks: TracksResult, pre: PreprocessRe
     err = np.linalg.norm(uv.numpy() - tracks.xy[:, keep] * scale, axis=-1)
     vis = tracks.visible[:, keep]
     return [float(np.median(err[t][vis[t]])) if vis[t].any() else None for t in range(len(err))]
-
-
-# -- artifacts ----------------------------------------------------------------------------
-def save_result(result: DynamicResult, stage_dir: Path) -> None:
-    """``result.npz`` (everything but the metrics, uncompressed) and ``metrics.json``."""
-    m, sg = result.rest_mesh, result.gaussians
-    arrays: dict[str, np.ndarray] = {
-        "times": result.times.astype(np.float32),
-        "fps": np.asarray(result.fps, np.float64),
-        "verts": result.verts,
-        "vert_rot_log": result.vert_rot_log,
-        "gs_means": result.gs_means,
-        "gs_quats_wxyz": result.gs_quats_wxyz,
-        "gs_scales": result.gs_scales,
-        "gs_opacities": result.gs_opacities,
-        "gs_colors": result.gs_colors,
-        "rest_verts": m.verts.detach().cpu().float().numpy(),
-        "faces": m.faces.detach().cpu().numpy().astype(np.int64),
-        **surface_gaussians_arrays(sg, prefix="sg_"),
-    }
-    if m.vert_colors is not None:
-        arrays["vert_colors"] = m.vert_colors.detach().cpu().float().numpy()
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    atomic_write_bytes(buf.getvalue(), Path(stage_dir) / RESULT_NAME)
-    write_json(Path(stage_dir) / "metrics.json", result.metrics)
-
-
-def load(stage_dir: Path) -> DynamicResult:
-    """Read ``result.npz`` (+ ``metrics.json``) of a finished dynamic stage."""
-    stage_dir = Path(stage_dir)
-    path = stage_dir / RESULT_NAME
-    if not path.is_file():
-        raise DynamicStageError(f"no dynamic result at {path}")
-    with np.load(path, allow_pickle=False) as z:
-        a = {k: z[k] for k in z.files}
-    colors = torch.from_numpy(a["vert_colors"]) if "vert_colors" in a else None
-    mesh = TriMesh(torch.from_numpy(a["rest_verts"]), torch.from_numpy(a["faces"]), colors)
-    sg = surface_gaussians_from_arrays(a, prefix="sg_")
-    metrics_path = stage_dir / "metrics.json"
-    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
-    return DynamicResult(
-        rest_mesh=mesh,
-        gaussians=sg,
-        times=a["times"],
-        fps=float(a["fps"]),
-        verts=a["verts"],
-        vert_rot_log=a["vert_rot_log"],
-        gs_means=a["gs_means"],
-        gs_quats_wxyz=a["gs_quats_wxyz"],
-        gs_scales=a["gs_scales"],
-        gs_opacities=a["gs_opacities"],
-        gs_colors=a["gs_colors"],
-        metrics=metrics,
-    )
 
 
 def load_network(stage_dir: Path) -> DeformationNetwork:

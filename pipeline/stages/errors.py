@@ -106,6 +106,13 @@ class DeviceUnavailable(PipelineError):
     code = "device_unavailable"
 
 
+class DynamicStageError(PipelineError):
+    """The dynamic stage cannot run on its inputs (e.g. a mesh too small for a graph, tracks
+    of another video)."""
+
+    code = "dynamic_failed"
+
+
 class StageUnavailable(PipelineError):
     """A stage was requested that this build does not implement yet."""
 

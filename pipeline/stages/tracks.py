@@ -30,9 +30,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pipeline import fileio
 from pipeline.config import PipelineConfig, TracksConfig
 from pipeline.stages.artifacts import PreprocessResult, RefineResult, write_json, write_png
-from pipeline.stages.context import StageContext, atomic_write_bytes
+from pipeline.stages.context import StageContext
 from pipeline.stages.errors import PipelineError
 from pipeline.tracking import TrackingError, TrackParams, track_points
 
@@ -243,7 +244,7 @@ def save(result: TracksResult, stage_dir: Path) -> None:
         bary=result.bary.astype(np.float32),
         resolution=np.asarray(result.resolution, np.int64),
     )
-    atomic_write_bytes(buf.getvalue(), Path(stage_dir) / TRACKS_NAME)
+    fileio.atomic_write_bytes(Path(stage_dir) / TRACKS_NAME, buf.getvalue())
     write_json(Path(stage_dir) / "metrics.json", result.metrics)
 
 

@@ -119,7 +119,7 @@ def test_relift_puts_reseeded_tracks_on_the_posed_surface_at_their_start(job):
         ref.mesh, dynamic.graph_config(cfg, 0), job / "dynamic" / "graph.npz"
     )
     rest = dynamic.RestModel(ref, graph, cfg, torch.device("cpu"))
-    tt = dynamic._TrackTargets(tr, rest, tr.resolution, torch.device("cpu"))
+    tt = dynamic.TrackTargets(tr, rest, tr.resolution, torch.device("cpu"))
     n0 = tt.n
     assert n0 == int(tr.lifted.sum())
     starts = sorted(int(s) for s in np.unique(tr.start) if s > 0)
@@ -138,7 +138,7 @@ def test_relift_puts_reseeded_tracks_on_the_posed_surface_at_their_start(job):
         uv, _ = project_points(torch.from_numpy(pts), cam.viewmat, cam.K)
         assert np.abs(uv.numpy() - tr.xy[s, ids]).max() < 1e-3
     st = tt.state()
-    other = dynamic._TrackTargets(tr, rest, tr.resolution, torch.device("cpu"))
+    other = dynamic.TrackTargets(tr, rest, tr.resolution, torch.device("cpu"))
     other.load_state(st)
     assert other.n == tt.n and torch.equal(other.tri, tt.tri)
     assert dynamic.relift_steps(cfg) == []  # off unless asked for

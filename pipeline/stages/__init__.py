@@ -12,8 +12,8 @@ events and sinks, ``training`` the learning-rate schedule and RNG state of the t
 loops; ``errors``
 the pipeline's root exception :class:`~pipeline.stages.errors.PipelineError` and its
 subclasses, each with a machine-readable ``code``; ``artifacts`` the typed results of the
-stages and their files (one codec place, the dynamic result's too); ``video_io`` and ``masks`` the decoding and masking helpers
-of preprocess.
+stages and their files (one codec place, the dynamic result's too); ``video_io`` and
+``masks`` the decoding and masking helpers of preprocess.
 
 Import direction: stages import ``pipeline.config`` and every layer below (geometry,
 render, deform, losses, guidance, export, structures, conventions); the runner and the CLI

@@ -11,7 +11,7 @@ import mimetypes
 from datetime import datetime
 from enum import Enum
 from pathlib import PurePath
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -20,14 +20,9 @@ from api_schema.errors import ErrorBody
 MaskMethod = Literal["auto", "alpha", "prompt", "matting", "background", "temporal"]
 Coord = Annotated[int, Field(ge=0, le=65_536)]
 StageName = Literal["preprocess", "coarse", "refine", "tracks", "dynamic", "export"]
-STAGE_NAMES: tuple[StageName, ...] = (
-    "preprocess",
-    "coarse",
-    "refine",
-    "tracks",
-    "dynamic",
-    "export",
-)
+# the service's copy of pipeline.config.StageName (the service never imports the pipeline;
+# tests/api_schema checks the two agree)
+STAGE_NAMES: tuple[StageName, ...] = get_args(StageName)
 
 
 class JobState(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import Field, ValidationInfo, field_validator
 
@@ -19,7 +19,7 @@ from pipeline.config_preprocess import PreprocessConfig, _Section
 
 PresetName = Literal["preview", "paper"]
 StageName = Literal["preprocess", "coarse", "refine", "tracks", "dynamic", "export"]
-STAGES: tuple[StageName, ...] = ("preprocess", "coarse", "refine", "tracks", "dynamic", "export")
+STAGES: tuple[StageName, ...] = get_args(StageName)
 
 
 class CoarseConfig(_Section):
@@ -46,7 +46,6 @@ class RefineConfig(_Section):
     )
     w_rgb: float = Field(1000.0, ge=0, description="reference RGB L2 weight (paper 1000)")
     w_mask: float = Field(500.0, ge=0, description="reference mask L2 weight (paper 500)")
-    w_sds: float = Field(0.1, ge=0, description="SDS weight when guidance is on (paper 0.1)")
     w_normal: float = Field(10.0, ge=0, description="normal consistency weight")
     w_laplacian: float = Field(50.0, ge=0, description="Laplacian smoothing weight")
     laplacian: Literal["uniform", "cot"] = Field("uniform", description="Laplacian weights")
@@ -123,6 +122,12 @@ class DynamicConfig(_Section):
         "augmented-edge Dijkstra (~10x faster, same neighbours up to near-ties), or "
         "euclidean (the ablation)",
     )
+    heat_t_coef: float = Field(
+        1.0,
+        gt=0,
+        le=100,
+        description="heat-method diffusion time in mean squared edge lengths (graph = heat)",
+    )
     # deformation network Ψ(p, τ)
     width: int = Field(128, ge=8, le=2048, description="MLP width (paper-preset 256)")
     depth: int = Field(4, ge=2, le=16, description="MLP hidden layers (paper-preset 8)")
@@ -188,7 +193,6 @@ class DynamicConfig(_Section):
         "and rigidity, not the colours of sides the reference never saw, decide a turn)",
     )
     w_mask: float = Field(500.0, ge=0, description="reference mask L2 weight (paper 500)")
-    w_sds: float = Field(0.1, ge=0, description="SDS weight when guidance is on (paper 0.1)")
     arap: bool = Field(True, description="use the ARAP term (ablation switch)")
     w_arap: float = Field(
         50.0,
@@ -274,6 +278,21 @@ class DynamicConfig(_Section):
         description="weight of an edge-strain penalty: mean squared relative change of the "
         "mesh's edge lengths (0 = off, paper preset 0); pushes foreshortening towards "
         "turning, not shrinking",
+    )
+    w_volume: float = Field(
+        0.0,
+        ge=0,
+        description="weight of volume preservation: mean squared relative change of the "
+        "enclosed volume of each of volume_segments pieces over the sampled frames "
+        "(pipeline.losses.volume; not in the paper, paper preset 0): a squeeze loses volume, "
+        "a turn or a bend does not, whatever the rest depth (0 = off)",
+    )
+    volume_segments: int = Field(
+        1,
+        ge=1,
+        le=256,
+        description="pieces the volume term keeps separately (k-means of the rest faces; "
+        "1 = the whole closed mesh)",
     )
     rigidity_robust: float = Field(
         0.0,

@@ -8,10 +8,12 @@ import logging
 import signal
 import sys
 from pathlib import Path
+from typing import get_args
 
-# Literal copies (so `dm4d --help` does not import torch); a test checks they match config.
-STAGE_NAMES = ("preprocess", "coarse", "refine", "tracks", "dynamic", "export")
-PRESET_NAMES = ("preview", "paper")
+from pipeline.config import STAGES as STAGE_NAMES  # pydantic only: `dm4d --help` stays light
+from pipeline.config import PresetName
+
+PRESET_NAMES: tuple[str, ...] = get_args(PresetName)
 
 _DESCRIPTION = """\
 Turn a monocular video of one moving object into an animated 3D asset, stage by stage:

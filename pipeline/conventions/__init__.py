@@ -1,4 +1,4 @@
-"""Conventions, once, as code (DESIGN.md §3).
+"""Conventions, once, as code (docs/conventions.md).
 
 - World: right-handed, Y up, metres; object inside a sphere of radius ~0.5 at frame 0.
 - Cameras orbit the origin (distance 3.8, vertical fov 20°). Azimuth 0 puts the camera

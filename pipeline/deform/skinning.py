@@ -144,12 +144,8 @@ def dqs(
 def hybrid(
     rest_verts: Float[Tensor, "V 3"], graph: DeformationGraph, tf: NodeTransforms
 ) -> Float[Tensor, "*T V 3"]:
-    """Adaptive hybrid skinning: (1 - η_v) LBS(S̄) + η_v DQS."""
-    _check(rest_verts, graph, tf)
-    eta_v = vertex_blend(graph, tf.eta)
-    v_lbs = lbs(rest_verts, graph, tf, strain=effective_strain(tf))
-    v_dqs = dqs(rest_verts, graph, tf)
-    return (1.0 - eta_v[..., None]) * v_lbs + eta_v[..., None] * v_dqs
+    """Adaptive hybrid skinning: (1 - η_v) LBS(S̄) + η_v DQS (the positions of ``skin``)."""
+    return skin(rest_verts, graph, tf, "hybrid").verts
 
 
 def vertex_blend(

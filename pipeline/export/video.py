@@ -3,7 +3,7 @@
 The mp4 is H.264 (libx264), yuv420p, even width and height (odd sizes are padded by
 repeating the last row/column), with ``+faststart`` so the index sits at the front and a
 browser can start playing before the download ends. Images in are uint8 [.., H, W, 3] or
-float in [0, 1] (DESIGN.md §3).
+float in [0, 1] (docs/conventions.md).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Seeded random scenes for the renderer's tests, benchmarks and GPU check.
 
-``sphere_gaussians`` fills the object sphere (radius 0.5 at the origin, DESIGN.md §3) with
+``sphere_gaussians`` fills the object sphere (radius 0.5 at the origin, docs/conventions.md) with
 Gaussians sized so the orbit view is covered like a real object; ``mixed_gaussians`` adds
 the awkward cases (behind the camera, off-screen, huge, tiny, zero opacity).
 """

@@ -41,7 +41,9 @@ GRAPH_NAME = "graph.npz"
 
 
 def graph_config(cfg: DynamicConfig, seed: int) -> GraphConfig:
-    return GraphConfig(n_nodes=cfg.n_nodes, k=cfg.k, metric=cfg.graph, seed=seed)
+    return GraphConfig(
+        n_nodes=cfg.n_nodes, k=cfg.k, metric=cfg.graph, seed=seed, heat_t_coef=cfg.heat_t_coef
+    )
 
 
 def network_config(cfg: DynamicConfig) -> DeformNetConfig:

@@ -18,6 +18,7 @@ from pipeline.losses.arap import arap_energy
 from pipeline.losses.image import mask_l2, rgb_l2
 from pipeline.losses.mesh_reg import normal_consistency
 from pipeline.losses.tracks import depth_visible, edge_strain, surface_points, track_loss
+from pipeline.losses.volume import rest_volumes, volume_change, volume_segments
 from pipeline.render import render
 from pipeline.stages.artifacts import PreprocessResult
 from pipeline.stages.dynamic_model import RestModel
@@ -154,6 +155,10 @@ class Objective:
         self.viewmat = torch.as_tensor(self.camera.viewmat, dtype=torch.float32, device=device)
         self.K = torch.as_tensor(self.camera.K, dtype=torch.float32, device=device)
         self.tracks: TrackTargets | None = None
+        if cfg.w_volume > 0:
+            n = cfg.volume_segments
+            self.volume_labels = volume_segments(rest.verts, rest.faces, n)
+            self.rest_volumes = rest_volumes(rest.verts, rest.faces, self.volume_labels, n)
         if cfg.tracks and cfg.w_track > 0 and tracks is not None and tracks.lifted.any():
             if tracks.xy.shape[0] != pre.frames.n_frames:
                 raise DynamicStageError(
@@ -228,6 +233,12 @@ class Objective:
             rest_len = rest.rest_edge_lengths(rest_v)
             terms["strain"] = edge_strain(sk.verts, rest.edges, rest_len, cfg.rigidity_robust)
             total = total + cfg.w_strain * terms["strain"]
+        if cfg.w_volume > 0:
+            v0 = self.rest_volumes
+            if rest.learns_shape:  # the learned rest shape's own volumes
+                v0 = rest_volumes(rest_v, rest.faces, self.volume_labels, cfg.volume_segments)
+            terms["volume"] = volume_change(sk.verts, rest.faces, self.volume_labels, v0)
+            total = total + cfg.w_volume * terms["volume"]
         if cfg.w_depth > 0 or cfg.w_depth_mean > 0:
             dz = (sk.verts - rest_v) @ self.view_axis  # [F, V]
             if cfg.w_depth > 0:

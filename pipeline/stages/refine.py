@@ -5,7 +5,8 @@ attribute (in-plane angle, two log-scales, opacity logit, RGB colour) are optimi
 with Adam against the reference frame: ``w_rgb * L2(rgb) + w_mask * L2(alpha, mask)`` (the
 paper's 1000 / 500), plus ``w_normal * normal consistency`` and
 ``w_laplacian * Laplacian / mean edge length`` so the unseen back stays smooth. The SDS
-term (``w_sds``, paper 0.1) needs a guidance model; with ``guidance = "none"`` it is off.
+term (paper weight 0.1; its config key comes with the guidance model) is off with
+``guidance = "none"``.
 
 Checkpoints (every ``checkpoint_every`` steps, and when asked to stop) hold the parameters,
 the Adam state, the RNG states and the step; a resumed run continues from them.

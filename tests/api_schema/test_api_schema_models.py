@@ -166,3 +166,10 @@ def test_prompt_options_from_submit_sets() -> None:
                 {"box": [-1, 0, 4, 4]}, {"matting_model": "../x"}):  # fmt: skip
         with pytest.raises(ValidationError):
             JobOptions.model_validate_json(json.dumps(bad))
+
+
+def test_the_service_stage_list_is_the_pipelines():
+    from api_schema.jobs import STAGE_NAMES
+    from pipeline.config import STAGES
+
+    assert STAGE_NAMES == STAGES

@@ -29,8 +29,9 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import fileio
+from pipeline.config import STAGES
 
-STAGE_ORDER = ("preprocess", "coarse", "refine", "tracks", "dynamic", "export")
+STAGE_ORDER = STAGES
 CODE_VERSION = "stub-1"
 
 

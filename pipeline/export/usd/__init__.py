@@ -3,7 +3,7 @@
 One module per job; every public name is re-exported here, so callers import from
 ``pipeline.export.usd`` (or ``pipeline.export``):
 
-- :mod:`~pipeline.export.usd.layout`: the file layout (DESIGN.md §6; docs/results.md has the
+- :mod:`~pipeline.export.usd.layout`: the file layout (docs/results.md has the
   full table): prim paths, attribute names, ``FORMAT_VERSION``, the conversions to ``Vt``
   arrays (quaternions wxyz <-> USD's xyzw in :func:`quats_to_vt` / :func:`quats_from_vt`)
   and :func:`splat_extent`.

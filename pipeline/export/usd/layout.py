@@ -1,6 +1,6 @@
 """The layout of a dm4d OpenUSD result: prim paths, attribute names, conversions to ``Vt``.
 
-Layout (DESIGN.md §6; docs/results.md has the full table):
+Layout (docs/results.md has the full table):
 
 - stage: defaultPrim ``/Result``, upAxis Y, metersPerUnit 1, timeCodesPerSecond =
   framesPerSecond = fps, time codes 0 .. T-1 (frame i at time code i); provenance in the root

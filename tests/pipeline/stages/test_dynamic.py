@@ -271,7 +271,7 @@ def test_config_presets_and_ablation_switches():
     paper = preset("paper").dynamic
     assert (paper.n_nodes, paper.k, paper.steps, paper.frames_per_step) == (1024, 4, 2000, 8)
     assert paper.lr == pytest.approx(3.2e-4) and (paper.width, paper.depth) == (256, 8)
-    assert (paper.w_ref, paper.w_mask, paper.w_normal, paper.w_sds) == (5000, 500, 10, 0.1)
+    assert (paper.w_ref, paper.w_mask, paper.w_normal) == (5000, 500, 10)
     assert 1 <= paper.w_arap <= 10 and paper.graph == "heat" and paper.skinning == "hybrid"
     pv = preset().with_overrides(["dynamic.arap=off", "dynamic.graph=euclidean"]).dynamic
     assert pv.arap is False and pv.graph == "euclidean"
@@ -355,3 +355,47 @@ def test_rest_depth_scale_scales_the_relief_along_the_rays_and_keeps_frame_0(don
     assert float(rest.rest_edge_lengths(v).mean()) < float(rest.rest_edge_len.mean())
     v.sum().backward()
     assert rest.depth_log_scale.grad is not None and torch.isfinite(rest.depth_log_scale.grad)
+
+
+def test_volume_term_is_zero_for_a_turn_and_charges_a_squeeze(done_job):
+    """``w_volume``: the objective's volume term is the mean squared relative volume change
+    of the skinned mesh. Here Ψ's output is replaced by a rigid turn of every node (0 up to
+    rounding) and by a sideways squeeze of the vertices ((1 - c)^2 on the one segment)."""
+    from pipeline.deform.transforms import NodeTransforms
+    from pipeline.stages.dynamic_objective import Objective
+
+    job, _ = done_job
+    cfg = _cfg("dynamic.w_volume=1000", "dynamic.tracks=false").dynamic
+    ref = load_refine(job / "refine")
+    pre = load_preprocess(job / "preprocess")
+    graph = load_graph(job / "dynamic" / "graph.npz")
+    rest = dynamic.RestModel(ref, graph, cfg, torch.device("cpu"))
+    obj = Objective(rest, pre, cfg, torch.device("cpu"))
+    assert obj.rest_volumes.shape == (1,) and float(obj.rest_volumes[0]) > 0
+    nodes = rest.graph.node_positions
+    n = nodes.shape[0]
+    ang = 0.6  # about the vertical axis through the origin: node k moves by (R - I) p_k
+    R = torch.tensor(
+        [[np.cos(ang), 0.0, np.sin(ang)], [0.0, 1.0, 0.0], [-np.sin(ang), 0.0, np.cos(ang)]],
+        dtype=torch.float32,
+    )
+    q = torch.tensor([np.cos(ang / 2), 0.0, np.sin(ang / 2), 0.0], dtype=torch.float32)
+
+    class Turn(torch.nn.Module):
+        def forward(self, p, tau):
+            t = tau.shape[0]
+            return NodeTransforms(
+                quat_wxyz=q.expand(t, n, 4),
+                S=torch.eye(3).expand(t, n, 3, 3),
+                t=(nodes @ R.T - nodes).expand(t, n, 3),
+                eta=torch.full((t, n), 0.5),
+            )
+
+    _, terms, _ = obj(Turn(), np.array([0, 1]))
+    assert float(terms["volume"]) < 1e-8
+    from pipeline.losses.volume import volume_change
+
+    c = 0.8
+    squeezed = rest.verts * torch.tensor([c, 1.0, 1.0])
+    got = float(volume_change(squeezed[None], rest.faces, obj.volume_labels, obj.rest_volumes))
+    assert got == pytest.approx((1 - c) ** 2, rel=1e-4)

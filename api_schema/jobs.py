@@ -45,7 +45,12 @@ TERMINAL_STATES: frozenset[JobState] = frozenset(
 
 
 class JobOptions(BaseModel):
-    """What a client may choose for a job. Unset fields keep the preset's values."""
+    """What a client may choose for a job. Unset fields keep the preset's values.
+
+    A field that sets a pipeline setting names it in ``json_schema_extra["config_key"]``
+    (the worker applies them by that key; ``config_keys()`` lists them); the service never
+    imports the pipeline, so tests/worker checks every such field's type and bounds against
+    the pipeline config's field."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -54,40 +59,74 @@ class JobOptions(BaseModel):
         description="'preview' (CPU-sized) or 'paper' (the paper's settings; GPU)",
     )
     n_frames: int | None = Field(
-        default=None, ge=1, le=512, description="frames sampled from the video"
+        json_schema_extra={"config_key": "preprocess.n_frames"},
+        default=None,
+        ge=1,
+        le=512,
+        description="frames sampled from the video",
     )
     resolution: int | None = Field(
-        default=None, ge=32, le=2048, description="working resolution (px)"
+        json_schema_extra={"config_key": "preprocess.resolution"},
+        default=None,
+        ge=32,
+        le=2048,
+        description="working resolution (px)",
     )
     refine_steps: int | None = Field(
-        default=None, ge=0, le=100_000, description="static refine steps"
+        json_schema_extra={"config_key": "refine.steps"},
+        default=None,
+        ge=0,
+        le=100_000,
+        description="static refine steps",
     )
     dynamic_steps: int | None = Field(
-        default=None, ge=0, le=100_000, description="dynamic stage steps"
+        json_schema_extra={"config_key": "dynamic.steps"},
+        default=None,
+        ge=0,
+        le=100_000,
+        description="dynamic stage steps",
     )
-    seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
+    seed: int | None = Field(
+        json_schema_extra={"config_key": "seed"}, default=None, ge=0, le=2**31 - 1
+    )
     checkpoint_every: int | None = Field(
-        default=None, ge=1, le=100_000, description="steps between in-stage checkpoints"
+        json_schema_extra={"config_key": "checkpoint_every"},
+        default=None,
+        ge=1,
+        le=100_000,
+        description="steps between in-stage checkpoints",
     )
     until: StageName | None = Field(default=None, description="stop after this stage (inclusive)")
     mask: MaskMethod | None = Field(
+        json_schema_extra={"config_key": "preprocess.mask"},
         default=None,
         description="how the object is found: auto (default) tries alpha, the prompt, the "
         "matting model, a uniform border, then a still-camera background model",
     )
     box: tuple[Coord, Coord, Coord, Coord] | None = Field(
+        json_schema_extra={"config_key": "preprocess.box"},
         default=None,
         description="prompt box [x0, y0, x1, y1] around the object on frame prompt_frame, in "
         "source pixels (ends exclusive); needed when the camera moves",
     )
     fg_points: list[tuple[Coord, Coord]] | None = Field(
-        default=None, max_length=64, description="prompt points [x, y] on the object"
+        json_schema_extra={"config_key": "preprocess.fg_points"},
+        default=None,
+        max_length=64,
+        description="prompt points [x, y] on the object",
     )
     bg_points: list[tuple[Coord, Coord]] | None = Field(
-        default=None, max_length=64, description="prompt points [x, y] on the background"
+        json_schema_extra={"config_key": "preprocess.bg_points"},
+        default=None,
+        max_length=64,
+        description="prompt points [x, y] on the background",
     )
     prompt_frame: int | None = Field(
-        default=None, ge=0, le=511, description="sampled frame the prompt is drawn on (0)"
+        json_schema_extra={"config_key": "preprocess.prompt_frame"},
+        default=None,
+        ge=0,
+        le=511,
+        description="sampled frame the prompt is drawn on (0)",
     )
     matting_model: str | None = Field(
         default=None,
@@ -101,6 +140,16 @@ class JobOptions(BaseModel):
         description="batch label for grouping/filtering",
     )
     name: str | None = Field(default=None, max_length=200, description="free-form label")
+
+    @classmethod
+    def config_keys(cls) -> dict[str, str]:
+        """Field name -> the pipeline config key it sets (``section.field`` or ``field``)."""
+        out = {}
+        for name, info in cls.model_fields.items():
+            extra = info.json_schema_extra
+            if isinstance(extra, dict) and isinstance(extra.get("config_key"), str):
+                out[name] = str(extra["config_key"])
+        return out
 
     @field_validator("box", mode="before")
     @classmethod

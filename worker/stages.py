@@ -27,20 +27,7 @@ def build_config(options: JobOptions, matting_models: str = "") -> PipelineConfi
     model is chosen by name from the ``matting_models`` registry (never a client path)."""
     preset = _pipeline("pipeline.config").preset
     overrides: dict[str, Any] = {}
-    mapping = {
-        "n_frames": "preprocess.n_frames",
-        "resolution": "preprocess.resolution",
-        "mask": "preprocess.mask",
-        "box": "preprocess.box",
-        "fg_points": "preprocess.fg_points",
-        "bg_points": "preprocess.bg_points",
-        "prompt_frame": "preprocess.prompt_frame",
-        "refine_steps": "refine.steps",
-        "dynamic_steps": "dynamic.steps",
-        "seed": "seed",
-        "checkpoint_every": "checkpoint_every",
-    }
-    for field, key in mapping.items():
+    for field, key in JobOptions.config_keys().items():
         value = getattr(options, field)
         if value is not None:
             overrides[key] = value

@@ -92,3 +92,43 @@ def test_the_horse_sigterm_handler_sets_the_shared_shutdown_flag() -> None:
     finally:
         signal.signal(signal.SIGTERM, old)
         signals.SHUTDOWN.clear()
+
+
+def test_job_options_match_the_pipeline_fields_they_set() -> None:
+    """Each JobOptions field with a config_key names a real pipeline setting, and its
+    bounds lie within that setting's (the service may be stricter, never looser)."""
+    import annotated_types as at
+
+    from api_schema import JobOptions
+    from pipeline.config import PipelineConfig
+
+    def bounds(info: Any) -> tuple[float, float]:
+        lo, hi = -float("inf"), float("inf")
+        for m in info.metadata:
+            if isinstance(m, at.Ge):
+                lo = max(lo, float(m.ge))  # type: ignore[arg-type]
+            if isinstance(m, at.Gt):
+                lo = max(lo, float(m.gt))  # type: ignore[arg-type]
+            if isinstance(m, at.Le):
+                hi = min(hi, float(m.le))  # type: ignore[arg-type]
+            if isinstance(m, at.Lt):
+                hi = min(hi, float(m.lt))  # type: ignore[arg-type]
+        return lo, hi
+
+    keys = JobOptions.config_keys()
+    assert {"n_frames", "resolution", "dynamic_steps", "box", "seed"} <= set(keys)
+    for field, key in keys.items():
+        model: Any = PipelineConfig
+        *sections, name = key.split(".")
+        for sec in sections:
+            model = model.model_fields[sec].annotation
+        assert name in model.model_fields, key
+        lo, hi = bounds(JobOptions.model_fields[field])
+        plo, phi = bounds(model.model_fields[name])
+        assert lo >= plo and hi <= phi, (field, (lo, hi), key, (plo, phi))
+    # and every mapped option reaches the config
+    from worker.stages import build_config
+
+    cfg = build_config(JobOptions(n_frames=7, dynamic_steps=11, seed=3, prompt_frame=1))
+    assert (cfg.preprocess.n_frames, cfg.dynamic.steps, cfg.seed) == (7, 11, 3)
+    assert cfg.preprocess.prompt_frame == 1

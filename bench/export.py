@@ -32,8 +32,11 @@ from pathlib import Path
 
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "support"))  # test scenes
+
+from dm4d_export_examples import synthetic_stream  # noqa: E402
+
 from pipeline.export import FrameStream, write_glb, write_usd, write_usdz
-from pipeline.export.examples import synthetic_stream
 
 
 def _status_mb() -> dict[str, float]:

@@ -6,7 +6,7 @@ Each (backend, scene) runs in its own subprocess so that its peak memory (RSS hi
 mark above the level after set-up and a warm-up render of a tiny scene) is its own. Times are
 wall-clock medians over ``--repeats`` runs after one warm-up; ``fwd`` builds the autograd
 graph as training does, ``fwdbwd`` adds ``backward()`` of a weighted sum of rgb, alpha and
-depth. Scene: ``pipeline.render.testing.sphere_gaussians(n, seed=0, size=SIZE)`` (uniform in
+depth. Scene: ``dm4d_render_scenes.sphere_gaussians(n, seed=0, size=SIZE)`` (uniform in
 the radius-0.5 ball, std devs ``SIZE·0.6·(V/n)^(1/3)``, opacities U(0.05, 1)) seen from
 ``orbit_camera(30, 15)``; the object's silhouette is opaque (alpha ~0.9998 inside).
 Subprocesses get ``OMP_WAIT_POLICY=PASSIVE`` unless the caller set it.
@@ -38,9 +38,13 @@ def worker(backend: str, n: int, res: int, repeats: int, threads: int, size: flo
     import numba
     import torch
 
+    sys.path.insert(
+        0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "support")
+    )
+    from dm4d_render_scenes import sphere_gaussians
+
     from pipeline.conventions import orbit_camera
     from pipeline.render import render
-    from pipeline.render.testing import sphere_gaussians
     from pipeline.structures import Gaussians
 
     torch.set_num_threads(threads)

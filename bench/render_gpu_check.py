@@ -16,13 +16,16 @@ import json
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import torch
 
-from pipeline.conventions import orbit_camera
-from pipeline.render import render
-from pipeline.render.testing import mixed_gaussians, sphere_gaussians
-from pipeline.structures import Gaussians
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "support"))  # test scenes
+from dm4d_render_scenes import mixed_gaussians, sphere_gaussians  # noqa: E402
+
+from pipeline.conventions import orbit_camera  # noqa: E402
+from pipeline.render import render  # noqa: E402
+from pipeline.structures import Gaussians  # noqa: E402
 
 FIELDS = ("means", "quats_wxyz", "scales", "opacities", "colors")
 SCENES = [

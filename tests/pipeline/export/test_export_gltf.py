@@ -7,6 +7,7 @@ import pygltflib
 import pytest
 import torch
 import trimesh
+from dm4d_export_examples import synthetic_result, synthetic_stream
 
 from pipeline.export import (
     ExportError,
@@ -17,7 +18,6 @@ from pipeline.export import (
     write_mesh_sequence,
     write_usd,
 )
-from pipeline.export.examples import synthetic_result, synthetic_stream
 from pipeline.geometry.mesh_ops import vertex_normals
 
 T = 5

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from dm4d_export_examples import synthetic_result, synthetic_stream, torus
 
 from pipeline.conventions.rotations import quat_to_matrix
 from pipeline.export import (
@@ -24,7 +25,6 @@ from pipeline.export import (
     srgb_to_linear,
     world_quats,
 )
-from pipeline.export.examples import synthetic_result, synthetic_stream, torus
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ import zipfile
 
 import numpy as np
 import pytest
+from dm4d_export_examples import synthetic_result, synthetic_stream
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdMedia, UsdVol, Vt
 
 from pipeline.export import (
@@ -24,7 +25,6 @@ from pipeline.export import (
     write_usd,
     write_usdz,
 )
-from pipeline.export.examples import synthetic_result, synthetic_stream
 from pipeline.export.usd import (
     ATTR_BARYCENTRICS,
     ATTR_FACE_INDEX,

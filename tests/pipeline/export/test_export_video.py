@@ -9,6 +9,7 @@ from types import SimpleNamespace
 import av
 import numpy as np
 import pytest
+from dm4d_export_examples import synthetic_result
 from PIL import Image
 
 from pipeline.export import (
@@ -19,7 +20,6 @@ from pipeline.export import (
     write_mp4,
     write_png,
 )
-from pipeline.export.examples import synthetic_result
 
 
 def _clip(T: int, H: int, W: int) -> np.ndarray:

@@ -7,10 +7,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from dm4d_render_scenes import sphere_gaussians
 
 from pipeline.conventions import orbit_camera
 from pipeline.render import RenderError, render, render_features
-from pipeline.render.testing import sphere_gaussians
 from pipeline.structures import Gaussians
 
 CAM = orbit_camera(0.0, resolution=(12, 10))

@@ -6,11 +6,11 @@ import numba
 import numpy as np
 import pytest
 import torch
+from dm4d_render_scenes import mixed_gaussians, sphere_gaussians
 
 from pipeline.conventions import orbit_camera
 from pipeline.render import render
 from pipeline.render.projection import camera_arrays, project_gaussians
-from pipeline.render.testing import mixed_gaussians, sphere_gaussians
 from pipeline.structures import Gaussians
 
 FIELDS = ("means", "quats_wxyz", "scales", "opacities", "colors")

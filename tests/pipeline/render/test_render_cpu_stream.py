@@ -5,11 +5,11 @@ nothing."""
 from __future__ import annotations
 
 import torch
+from dm4d_render_scenes import mixed_gaussians
 
 from pipeline.conventions import orbit_camera
 from pipeline.render import render
 from pipeline.render.cpu import _STREAMS
-from pipeline.render.testing import mixed_gaussians
 from pipeline.structures import Gaussians
 
 FIELDS = ("means", "quats_wxyz", "scales", "opacities", "colors")

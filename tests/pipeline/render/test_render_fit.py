@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 
 import torch
+from dm4d_render_scenes import sphere_gaussians
 
 from pipeline.conventions import orbit_camera
 from pipeline.render import render
-from pipeline.render.testing import sphere_gaussians
 from pipeline.structures import Gaussians
 
 

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import pytest
 import torch
+from dm4d_render_scenes import mixed_gaussians, sphere_gaussians
 
 from pipeline.conventions import orbit_camera
 from pipeline.render import render
-from pipeline.render.testing import mixed_gaussians, sphere_gaussians
 from pipeline.structures import Gaussians
 
 pytestmark = pytest.mark.gpu

@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 import torch
+from dm4d_render_scenes import mixed_gaussians, sphere_gaussians
 
 from pipeline.conventions import orbit_camera
 from pipeline.render import ALPHA_MAX, EPS2D, NEAR_PLANE, T_MIN, render, render_features
-from pipeline.render.testing import mixed_gaussians, sphere_gaussians
 from pipeline.structures import Gaussians
 
 

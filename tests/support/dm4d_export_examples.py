@@ -108,7 +108,7 @@ def synthetic_stream(
         fps=fps,
         provenance={
             "job_id": "synthetic",
-            "generator": "pipeline.export.examples.synthetic_stream",
+            "generator": "dm4d_export_examples.synthetic_stream",
             "parameters": {"rings": rings, "segments": segments, "per_face": per_face},
             "seed": seed,
         },

@@ -40,21 +40,30 @@ log = logging.getLogger("pipeline.stages.dynamic")
 GRAPH_NAME = "graph.npz"
 
 
+def _from_section(cls: type, cfg: DynamicConfig, rename: dict[str, str], **extra: object):
+    """``cls`` (a layer's own config dataclass) filled from the dynamic section's fields of
+    the same names (``rename``: dataclass field -> section field); the section owns the
+    user-facing defaults, the dataclass the validation. A dataclass field the section does
+    not have keeps its default."""
+    values = {}
+    for f in dataclasses.fields(cls):
+        name = rename.get(f.name, f.name)
+        if f.name in extra:
+            values[f.name] = extra[f.name]
+        elif name in DynamicConfig.model_fields:
+            value = getattr(cfg, name)
+            values[f.name] = tuple(value) if isinstance(value, list) else value
+    return cls(**values)
+
+
 def graph_config(cfg: DynamicConfig, seed: int) -> GraphConfig:
-    return GraphConfig(
-        n_nodes=cfg.n_nodes, k=cfg.k, metric=cfg.graph, seed=seed, heat_t_coef=cfg.heat_t_coef
-    )
+    out: GraphConfig = _from_section(GraphConfig, cfg, {"metric": "graph"}, seed=seed)
+    return out
 
 
 def network_config(cfg: DynamicConfig) -> DeformNetConfig:
-    return DeformNetConfig(
-        width=cfg.width,
-        depth=cfg.depth,
-        skips=tuple(cfg.skips),
-        pos_freqs=cfg.pos_freqs,
-        time_freqs=cfg.time_freqs,
-        eta_bias_init=cfg.eta_bias_init,
-    )
+    out: DeformNetConfig = _from_section(DeformNetConfig, cfg, {})
+    return out
 
 
 def build_or_load_graph(

@@ -399,3 +399,23 @@ def test_volume_term_is_zero_for_a_turn_and_charges_a_squeeze(done_job):
     squeezed = rest.verts * torch.tensor([c, 1.0, 1.0])
     got = float(volume_change(squeezed[None], rest.faces, obj.volume_labels, obj.rest_volumes))
     assert got == pytest.approx((1 - c) ** 2, rel=1e-4)
+
+
+def test_layer_configs_are_filled_from_the_dynamic_section_by_name():
+    import dataclasses as dc
+
+    from pipeline.deform import DeformNetConfig, GraphConfig
+    from pipeline.stages.dynamic_model import graph_config, network_config
+
+    cfg = preset().with_overrides(
+        ["dynamic.n_nodes=77", "dynamic.graph=dijkstra", "dynamic.heat_t_coef=2.5",
+         "dynamic.width=48", "dynamic.skips=[1, 2]", "dynamic.eta_bias_init=-1.5"]
+    ).dynamic  # fmt: skip
+    g, n = graph_config(cfg, seed=9), network_config(cfg)
+    assert (g.n_nodes, g.metric, g.heat_t_coef, g.seed) == (77, "dijkstra", 2.5, 9)
+    assert (n.width, n.skips, n.eta_bias_init) == (48, (1, 2), -1.5)
+    # every field of the layers' configs is settable from the section (metric is its `graph`,
+    # seed the job's) but the Dijkstra search radius (speed only)
+    unset = {f.name for f in dc.fields(GraphConfig) if f.name not in cfg.model_fields}
+    assert unset == {"metric", "seed", "dijkstra_radius_factor"}
+    assert all(f.name in cfg.model_fields for f in dc.fields(DeformNetConfig))

@@ -280,7 +280,7 @@ class DynamicConfig(_Section):
         "turning, not shrinking",
     )
     w_volume: float = Field(
-        0.0,
+        300.0,
         ge=0,
         description="weight of volume preservation: mean squared relative change of the "
         "enclosed volume of each of volume_segments pieces over the sampled frames "
@@ -431,6 +431,7 @@ _PAPER: dict[str, Any] = {
     "dynamic.tracks": False,  # not in the paper
     "dynamic.w_strain": 0.0,  # not in the paper
     "dynamic.w_depth_mean": 0.0,  # not in the paper
+    "dynamic.w_volume": 0.0,  # not in the paper
 }
 
 

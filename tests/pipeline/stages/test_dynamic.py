@@ -416,6 +416,6 @@ def test_layer_configs_are_filled_from_the_dynamic_section_by_name():
     assert (n.width, n.skips, n.eta_bias_init) == (48, (1, 2), -1.5)
     # every field of the layers' configs is settable from the section (metric is its `graph`,
     # seed the job's) but the Dijkstra search radius (speed only)
-    unset = {f.name for f in dc.fields(GraphConfig) if f.name not in cfg.model_fields}
+    unset = {f.name for f in dc.fields(GraphConfig) if f.name not in type(cfg).model_fields}
     assert unset == {"metric", "seed", "dijkstra_radius_factor"}
-    assert all(f.name in cfg.model_fields for f in dc.fields(DeformNetConfig))
+    assert all(f.name in type(cfg).model_fields for f in dc.fields(DeformNetConfig))

@@ -13,11 +13,12 @@ from datetime import UTC, datetime
 import redis
 from rq import Queue, Retry, Worker
 from rq.callbacks import Callback
-from rq.exceptions import InvalidJobOperation, NoSuchJobError
-from rq.job import Job, JobStatus
+from rq.job import Job
 from rq.serializers import JSONSerializer
 
 from api_schema import WorkerPublic
+from api_schema.chain import cancel_pending as cancel_pending  # re-export
+from api_schema.chain import job_id_of, rq_job_id
 from service.settings import ServiceSettings
 
 log = logging.getLogger(__name__)
@@ -25,16 +26,6 @@ log = logging.getLogger(__name__)
 TASK = "worker.tasks.run_stage"
 FAILURE_CALLBACK = "worker.tasks.on_stage_failure"
 RESULT_TTL_S = 7 * 24 * 3600
-
-
-def rq_job_id(job_id: str, generation: int, stage: str) -> str:
-    return f"dm4d-{job_id}-g{generation}-{stage}"
-
-
-def job_id_of(rq_id: str) -> str | None:
-    """The dm4d job id inside an RQ job id made by ``rq_job_id``."""
-    parts = rq_id.split("-")
-    return parts[1] if len(parts) >= 4 and parts[0] == "dm4d" else None
 
 
 def enqueue_chain(
@@ -59,26 +50,6 @@ def enqueue_chain(
         ids.append(job.id)
         prev = job
     return ids
-
-
-def cancel_pending(conn: redis.Redis, rq_ids: list[str]) -> list[str]:
-    """Cancel the RQ jobs that have not started; returns the ids of those still running
-    (they stop at their next step when they see the job's cancel flag)."""
-    running = []
-    for rid in rq_ids:
-        try:
-            job = Job.fetch(rid, connection=conn, serializer=JSONSerializer)
-        except NoSuchJobError:
-            continue
-        status = job.get_status(refresh=False)
-        if status in (JobStatus.QUEUED, JobStatus.DEFERRED, JobStatus.SCHEDULED):
-            try:
-                job.cancel()
-            except InvalidJobOperation:
-                pass
-        elif status == JobStatus.STARTED:
-            running.append(rid)
-    return running
 
 
 def queue_length(conn: redis.Redis, settings: ServiceSettings) -> int:

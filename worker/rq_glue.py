@@ -25,9 +25,9 @@ from typing import Any
 
 import redis
 from rq import Queue, Retry, Worker
-from rq.exceptions import InvalidJobOperation, NoSuchJobError
-from rq.job import Job, JobStatus
+from rq.job import Job
 
+from api_schema import chain
 from worker.settings import WorkerSettings
 from worker.signals import request_shutdown
 
@@ -139,20 +139,8 @@ def make_worker(
 
 
 def cancel_pending(conn: redis.Redis | None, rq_ids: list[str], settings: WorkerSettings) -> None:
-    """Cancel the chain's RQ jobs that have not started yet."""
+    """Cancel the chain's RQ jobs that have not started (``api_schema.chain``), on ``conn``
+    or a connection to ``settings.redis_url``."""
     if conn is None:
         conn = redis.Redis.from_url(settings.redis_url)
-    for rid in rq_ids:
-        try:
-            job = Job.fetch(rid, connection=conn, serializer=JSONRetrySerializer)
-        except NoSuchJobError:
-            continue
-        if job.get_status(refresh=False) in (
-            JobStatus.QUEUED,
-            JobStatus.DEFERRED,
-            JobStatus.SCHEDULED,
-        ):
-            try:
-                job.cancel()
-            except InvalidJobOperation:
-                pass
+    chain.cancel_pending(conn, rq_ids)

@@ -31,6 +31,7 @@ from rq.job import Job, get_current_job
 from rq.timeouts import JobTimeoutException
 
 from api_schema import ErrorBody, JobState, LogEvent, StatusEvent
+from api_schema.chain import generation_of
 from api_schema.errors import ErrorCode
 from api_schema.jobs import MaskInfo
 from api_schema.store import JobRecord, encode_fields, utcnow
@@ -104,7 +105,7 @@ class StageTask:
             return {"skipped": "deleted"}
         if rec.state.terminal:
             return {"skipped": rec.state.value}
-        if rq_job is not None and f"-g{rec.generation}-" not in rq_job.id:
+        if rq_job is not None and generation_of(rq_job.id) != rec.generation:
             return {"skipped": "superseded by a retry of the job"}
         if rec.cancel_requested:
             self._canceled(rec, stage, rq_job)

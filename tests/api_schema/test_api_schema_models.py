@@ -173,3 +173,24 @@ def test_the_service_stage_list_is_the_pipelines():
     from pipeline.config import STAGES
 
     assert STAGE_NAMES == STAGES
+
+
+def test_rq_chain_ids_round_trip():
+    from api_schema.chain import generation_of, job_id_of, rq_job_id
+    from api_schema.store import new_job_id
+
+    jid = new_job_id()
+    rid = rq_job_id(jid, 3, "dynamic")
+    assert (job_id_of(rid), generation_of(rid)) == (jid, 3)
+    for other in ("rq:job:abc", "dm4d-x", "other-abc-g1-coarse", f"dm4d-{jid}-gx-coarse"):
+        assert generation_of(other) is None
+    assert job_id_of("other-abc-g1-coarse") is None
+
+
+def test_chain_module_loads_no_redis_client():
+    import subprocess
+    import sys
+
+    code = "import sys, api_schema.chain; print('rq' in sys.modules, 'redis' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]

@@ -1,0 +1,57 @@
+"""The RQ chain of a job, as both sides see it: job ids, and cancelling what has not started.
+
+The service enqueues one RQ job per stage with the id ``dm4d-<job id>-g<generation>-<stage>``;
+the worker reads the generation back to skip stages of an older try, and both cancel the
+chain's jobs that have not started (the service on a cancel request, the worker when a job
+fails or is canceled). ``rq`` is imported inside ``cancel_pending`` only, so importing this
+module loads no Redis client.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+PREFIX = "dm4d"
+
+
+def rq_job_id(job_id: str, generation: int, stage: str) -> str:
+    return f"{PREFIX}-{job_id}-g{generation}-{stage}"
+
+
+def job_id_of(rq_id: str) -> str | None:
+    """The dm4d job id inside an RQ job id made by ``rq_job_id``."""
+    parts = rq_id.split("-")
+    return parts[1] if len(parts) >= 4 and parts[0] == PREFIX else None
+
+
+def generation_of(rq_id: str) -> int | None:
+    """The generation inside an RQ job id made by ``rq_job_id`` (None for another id)."""
+    parts = rq_id.split("-")
+    if len(parts) < 4 or parts[0] != PREFIX or not parts[2].startswith("g"):
+        return None
+    return int(parts[2][1:]) if parts[2][1:].isdigit() else None
+
+
+def cancel_pending(conn: Any, rq_ids: list[str]) -> list[str]:
+    """Cancel the chain's RQ jobs that have not started (queued, deferred, scheduled);
+    returns the ids of those still running (they stop at their next step when they see the
+    job's cancel flag). Ids RQ no longer knows are skipped."""
+    from rq.exceptions import InvalidJobOperation, NoSuchJobError
+    from rq.job import Job, JobStatus
+    from rq.serializers import JSONSerializer
+
+    running = []
+    for rid in rq_ids:
+        try:
+            job = Job.fetch(rid, connection=conn, serializer=JSONSerializer)
+        except NoSuchJobError:
+            continue
+        status = job.get_status(refresh=False)
+        if status in (JobStatus.QUEUED, JobStatus.DEFERRED, JobStatus.SCHEDULED):
+            try:
+                job.cancel()
+            except InvalidJobOperation:
+                pass
+        elif status == JobStatus.STARTED:
+            running.append(rid)
+    return running

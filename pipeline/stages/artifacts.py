@@ -99,7 +99,8 @@ def write_json(path: Path, obj: Any) -> None:
     fileio.atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
-def _save_npz(path: Path, compressed: bool = True, **arrays: Any) -> None:
+def save_npz(path: Path, compressed: bool = True, **arrays: Any) -> None:
+    """``arrays`` as one ``.npz`` at ``path``, written atomically (``pipeline.fileio``)."""
     import io
 
     buf = io.BytesIO()
@@ -130,7 +131,7 @@ def write_png(path: Path, img: np.ndarray) -> None:
 def save_preprocess(result: PreprocessResult, stage_dir: Path) -> None:
     stage_dir = Path(stage_dir)
     f = result.frames
-    _save_npz(
+    save_npz(
         stage_dir / "frames.npz",
         rgb=to_uint8(f.rgb),
         masks=to_uint8(f.masks),
@@ -170,7 +171,7 @@ def save_mesh(mesh: TriMesh, stage_dir: Path, stem: str = "mesh") -> None:
     if mesh.vert_colors is not None:
         colors = mesh.vert_colors.detach().cpu().numpy().astype(np.float32)
         arrays["vert_colors"] = colors
-    _save_npz(Path(stage_dir) / f"{stem}.npz", **arrays)
+    save_npz(Path(stage_dir) / f"{stem}.npz", **arrays)
     tm = trimesh.Trimesh(
         v, f, vertex_colors=None if colors is None else to_uint8(colors), process=False
     )
@@ -213,7 +214,7 @@ def surface_gaussians_from_arrays(a: Any, prefix: str = "") -> SurfaceGaussians:
 
 
 def save_surface_gaussians(sg: SurfaceGaussians, path: Path) -> None:
-    _save_npz(Path(path), **surface_gaussians_arrays(sg))
+    save_npz(Path(path), **surface_gaussians_arrays(sg))
 
 
 def load_surface_gaussians(path: Path) -> SurfaceGaussians:
@@ -299,7 +300,7 @@ def save_dynamic(result: DynamicResult, stage_dir: Path) -> None:
     }
     if m.vert_colors is not None:
         arrays["vert_colors"] = m.vert_colors.detach().cpu().float().numpy()
-    _save_npz(Path(stage_dir) / DYNAMIC_RESULT_NAME, compressed=False, **arrays)
+    save_npz(Path(stage_dir) / DYNAMIC_RESULT_NAME, compressed=False, **arrays)
     write_json(Path(stage_dir) / "metrics.json", result.metrics)
 
 

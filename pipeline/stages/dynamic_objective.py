@@ -18,7 +18,7 @@ from pipeline.losses.arap import arap_energy
 from pipeline.losses.image import mask_l2, rgb_l2
 from pipeline.losses.mesh_reg import normal_consistency
 from pipeline.losses.tracks import depth_visible, edge_strain, surface_points, track_loss
-from pipeline.losses.volume import rest_volumes, volume_change, volume_segments
+from pipeline.losses.volume import rest_volumes, segment_volumes, volume_change, volume_segments
 from pipeline.render import render
 from pipeline.stages.artifacts import PreprocessResult
 from pipeline.stages.dynamic_model import RestModel
@@ -235,8 +235,8 @@ class Objective:
             total = total + cfg.w_strain * terms["strain"]
         if cfg.w_volume > 0:
             v0 = self.rest_volumes
-            if rest.learns_shape:  # the learned rest shape's own volumes
-                v0 = rest_volumes(rest_v, rest.faces, self.volume_labels, cfg.volume_segments)
+            if rest.learns_shape:  # the learned rest shape's own volumes (checked once above)
+                v0 = segment_volumes(rest_v[None], rest.faces, self.volume_labels, v0.shape[0])[0]
             terms["volume"] = volume_change(sk.verts, rest.faces, self.volume_labels, v0)
             total = total + cfg.w_volume * terms["volume"]
         if cfg.w_depth > 0 or cfg.w_depth_mean > 0:

@@ -21,7 +21,6 @@ Artifacts (``<job>/tracks/``): ``tracks.npz`` (see :class:`TracksResult`), ``met
 
 from __future__ import annotations
 
-import io
 import json
 import time
 from dataclasses import dataclass
@@ -30,9 +29,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline import fileio
 from pipeline.config import PipelineConfig, TracksConfig
-from pipeline.stages.artifacts import PreprocessResult, RefineResult, write_json, write_png
+from pipeline.stages.artifacts import (
+    PreprocessResult,
+    RefineResult,
+    save_npz,
+    write_json,
+    write_png,
+)
 from pipeline.stages.context import StageContext
 from pipeline.stages.errors import PipelineError
 from pipeline.tracking import TrackingError, TrackParams, track_points
@@ -233,9 +237,9 @@ def overlay(rgb0: np.ndarray, tracks: TracksResult, max_paths: int = 400) -> np.
 
 
 def save(result: TracksResult, stage_dir: Path) -> None:
-    buf = io.BytesIO()
-    np.savez(
-        buf,
+    save_npz(
+        Path(stage_dir) / TRACKS_NAME,
+        compressed=False,
         xy=result.xy.astype(np.float32),
         visible=result.visible,
         confidence=result.confidence.astype(np.float32),
@@ -244,7 +248,6 @@ def save(result: TracksResult, stage_dir: Path) -> None:
         bary=result.bary.astype(np.float32),
         resolution=np.asarray(result.resolution, np.int64),
     )
-    fileio.atomic_write_bytes(Path(stage_dir) / TRACKS_NAME, buf.getvalue())
     write_json(Path(stage_dir) / "metrics.json", result.metrics)
 
 

@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: setup test lint fmt typecheck imports pytest demo demo-local bench clean
+.PHONY: setup test lint fmt typecheck imports pytest schema demo demo-local bench clean
 
 $(BIN)/dm4d: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -36,6 +36,12 @@ pytest: setup
 	$(BIN)/pytest $(PYTEST_ARGS)
 
 test: lint imports typecheck pytest
+
+# The pipeline settings' JSON schema the service reads its job options from (after a change
+# to pipeline/config*.py; tests/api_schema fails while it is stale).
+schema: setup
+	$(BIN)/python -c 'import json; from pipeline.config import settings_schema; \
+	  print(json.dumps(settings_schema(), indent=1, sort_keys=True))' > api_schema/pipeline_settings.json
 
 # The main job: a synthetic clip through the whole pipeline (preview preset, CPU), then the
 # result files copied to out/. Re-running skips the finished stages.

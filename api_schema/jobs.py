@@ -16,6 +16,7 @@ from typing import Annotated, Literal, get_args
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from api_schema.errors import ErrorBody
+from api_schema.settings import config_option
 
 MaskMethod = Literal["auto", "alpha", "prompt", "matting", "background", "temporal"]
 Coord = Annotated[int, Field(ge=0, le=65_536)]
@@ -47,10 +48,12 @@ TERMINAL_STATES: frozenset[JobState] = frozenset(
 class JobOptions(BaseModel):
     """What a client may choose for a job. Unset fields keep the preset's values.
 
-    A field that sets a pipeline setting names it in ``json_schema_extra["config_key"]``
-    (the worker applies them by that key; ``config_keys()`` lists them); the service never
-    imports the pipeline, so tests/worker checks every such field's type and bounds against
-    the pipeline config's field."""
+    A field that sets a pipeline setting is made by ``config_option(key)``: its bounds and
+    description come from the pipeline's settings schema (``api_schema/settings.py``; the
+    service may narrow them, never widen), and it names the key in
+    ``json_schema_extra["config_key"]`` (the worker applies the options by that key;
+    ``config_keys()`` lists them). tests/api_schema checks each annotation against the
+    setting's type."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -58,75 +61,31 @@ class JobOptions(BaseModel):
         default="preview",
         description="'preview' (CPU-sized) or 'paper' (the paper's settings; GPU)",
     )
-    n_frames: int | None = Field(
-        json_schema_extra={"config_key": "preprocess.n_frames"},
-        default=None,
-        ge=1,
-        le=512,
-        description="frames sampled from the video",
-    )
-    resolution: int | None = Field(
-        json_schema_extra={"config_key": "preprocess.resolution"},
-        default=None,
-        ge=32,
-        le=2048,
-        description="working resolution (px)",
-    )
-    refine_steps: int | None = Field(
-        json_schema_extra={"config_key": "refine.steps"},
-        default=None,
-        ge=0,
-        le=100_000,
-        description="static refine steps",
-    )
-    dynamic_steps: int | None = Field(
-        json_schema_extra={"config_key": "dynamic.steps"},
-        default=None,
-        ge=0,
-        le=100_000,
-        description="dynamic stage steps",
-    )
-    seed: int | None = Field(
-        json_schema_extra={"config_key": "seed"}, default=None, ge=0, le=2**31 - 1
-    )
-    checkpoint_every: int | None = Field(
-        json_schema_extra={"config_key": "checkpoint_every"},
-        default=None,
-        ge=1,
-        le=100_000,
-        description="steps between in-stage checkpoints",
-    )
+    n_frames: int | None = config_option("preprocess.n_frames")
+    resolution: int | None = config_option("preprocess.resolution")
+    refine_steps: int | None = config_option("refine.steps", description="static refine steps")
+    dynamic_steps: int | None = config_option("dynamic.steps", description="dynamic stage steps")
+    seed: int | None = config_option("seed", le=2**31 - 1)
+    checkpoint_every: int | None = config_option("checkpoint_every", le=100_000)
     until: StageName | None = Field(default=None, description="stop after this stage (inclusive)")
-    mask: MaskMethod | None = Field(
-        json_schema_extra={"config_key": "preprocess.mask"},
-        default=None,
+    mask: MaskMethod | None = config_option(
+        "preprocess.mask",
         description="how the object is found: auto (default) tries alpha, the prompt, the "
         "matting model, a uniform border, then a still-camera background model",
     )
-    box: tuple[Coord, Coord, Coord, Coord] | None = Field(
-        json_schema_extra={"config_key": "preprocess.box"},
-        default=None,
+    box: tuple[Coord, Coord, Coord, Coord] | None = config_option(
+        "preprocess.box",
         description="prompt box [x0, y0, x1, y1] around the object on frame prompt_frame, in "
         "source pixels (ends exclusive); needed when the camera moves",
     )
-    fg_points: list[tuple[Coord, Coord]] | None = Field(
-        json_schema_extra={"config_key": "preprocess.fg_points"},
-        default=None,
-        max_length=64,
-        description="prompt points [x, y] on the object",
+    fg_points: list[tuple[Coord, Coord]] | None = config_option(
+        "preprocess.fg_points", max_length=64, description="prompt points [x, y] on the object"
     )
-    bg_points: list[tuple[Coord, Coord]] | None = Field(
-        json_schema_extra={"config_key": "preprocess.bg_points"},
-        default=None,
-        max_length=64,
-        description="prompt points [x, y] on the background",
+    bg_points: list[tuple[Coord, Coord]] | None = config_option(
+        "preprocess.bg_points", max_length=64, description="prompt points [x, y] on the background"
     )
-    prompt_frame: int | None = Field(
-        json_schema_extra={"config_key": "preprocess.prompt_frame"},
-        default=None,
-        ge=0,
-        le=511,
-        description="sampled frame the prompt is drawn on (0)",
+    prompt_frame: int | None = config_option(
+        "preprocess.prompt_frame", le=511, description="sampled frame the prompt is drawn on (0)"
     )
     matting_model: str | None = Field(
         default=None,

@@ -385,6 +385,24 @@ class PipelineConfig(_Section):
         return PipelineConfig.model_validate(data)
 
 
+def settings_schema() -> dict[str, dict[str, Any]]:
+    """Every setting's JSON schema, keyed ``section.field`` (globals by bare name), in the
+    form ``api_schema/pipeline_settings.json`` stores: the service reads its job options'
+    bounds, types and descriptions from that file, never from this module
+    (``make schema`` rewrites it; tests/api_schema fails while it is stale)."""
+    schema = PipelineConfig.model_json_schema()
+    defs = schema.get("$defs", {})
+    out: dict[str, dict[str, Any]] = {}
+    for name, prop in schema["properties"].items():
+        ref = prop.get("$ref", "")
+        if ref.startswith("#/$defs/"):
+            for field, sub in defs[ref.removeprefix("#/$defs/")]["properties"].items():
+                out[f"{name}.{field}"] = {k: v for k, v in sub.items() if k != "title"}
+        else:
+            out[name] = {k: v for k, v in prop.items() if k != "title"}
+    return out
+
+
 def _parse(assignments: list[str]) -> list[tuple[str, Any]]:
     out = []
     for a in assignments:

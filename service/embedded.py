@@ -10,20 +10,19 @@ signal (so nothing outlives a killed ``serve``).
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import os
 import shutil
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from api_schema.procs import set_parent_death_signal
+
 log = logging.getLogger(__name__)
-PR_SET_PDEATHSIG = 1
 
 
 def find_redis_server() -> str | None:
@@ -47,11 +46,7 @@ def free_port() -> int:
 
 def _child_setup() -> None:  # runs in the child between fork and exec
     os.setsid()
-    if sys.platform.startswith("linux"):
-        try:
-            ctypes.CDLL("libc.so.6").prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-        except OSError:
-            pass
+    set_parent_death_signal(signal.SIGTERM)  # best effort: not on every platform
 
 
 def spawn(

@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import ctypes
 import json
 import logging
 import os
@@ -28,11 +27,11 @@ from rq import Queue, Retry, Worker
 from rq.job import Job
 
 from api_schema import chain
+from api_schema.procs import set_parent_death_signal
 from worker.settings import WorkerSettings
 from worker.signals import request_shutdown
 
 log = logging.getLogger(__name__)
-PR_SET_PDEATHSIG = 1
 
 
 class WorkHorseKilled(Exception):
@@ -61,14 +60,9 @@ class JSONRetrySerializer:
 
 def die_with_parent(expected_parent: int) -> None:
     """SIGKILL this process when its parent dies (Linux); exit now if it already has."""
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
-            log.warning("prctl(PR_SET_PDEATHSIG) failed: errno %d", ctypes.get_errno())
-    except OSError as exc:
-        log.warning("prctl unavailable: %s", exc)
+    problem = set_parent_death_signal(signal.SIGKILL)
+    if problem and sys.platform.startswith("linux"):
+        log.warning("%s", problem)
     if os.getppid() != expected_parent:  # the parent died before prctl took effect
         os._exit(1)
 

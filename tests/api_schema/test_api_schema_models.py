@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
 import time
 from datetime import UTC, datetime
 
@@ -188,9 +191,78 @@ def test_rq_chain_ids_round_trip():
 
 
 def test_chain_module_loads_no_redis_client():
-    import subprocess
-    import sys
-
     code = "import sys, api_schema.chain; print('rq' in sys.modules, 'redis' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux only")
+def test_parent_death_signal_is_set_in_the_kernel() -> None:
+    """The one prctl helper both sides use really sets the signal (read back with
+    PR_GET_PDEATHSIG, in a child so this test process keeps its own)."""
+    code = (
+        "import ctypes, signal\n"
+        "from api_schema.procs import set_parent_death_signal\n"
+        "assert set_parent_death_signal(signal.SIGUSR2) is None\n"
+        "out = ctypes.c_int(0)\n"
+        "ctypes.CDLL('libc.so.6').prctl(2, ctypes.byref(out), 0, 0, 0)  # PR_GET_PDEATHSIG\n"
+        "print(out.value)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert int(res.stdout) == int(signal.SIGUSR2)
+
+
+def test_pipeline_settings_file_is_current() -> None:
+    """api_schema/pipeline_settings.json is what the pipeline config's schema says now."""
+    from api_schema.settings import SETTINGS_FILE, pipeline_settings
+    from pipeline.config import settings_schema
+
+    assert pipeline_settings() == settings_schema(), f"{SETTINGS_FILE} is stale: run make schema"
+
+
+def test_job_options_take_types_and_bounds_from_the_settings() -> None:
+    """Each mapped option has its setting's JSON type (and enum), and bounds inside its
+    setting's: what the service accepts, the pipeline accepts."""
+    from pydantic import TypeAdapter
+
+    from api_schema.settings import pipeline_settings, setting_bounds
+
+    def value(schema: dict) -> dict:
+        branches = [b for b in schema.get("anyOf", []) if b.get("type") != "null"]
+        return branches[0] if len(branches) == 1 else schema
+
+    keys = JobOptions.config_keys()
+    assert len(keys) == 11
+    for field, key in keys.items():
+        mine = value(JobOptions.model_json_schema()["properties"][field])
+        theirs = value(pipeline_settings()[key])
+        assert mine.get("type") == theirs.get("type"), (field, mine, theirs)
+        assert mine.get("enum") == theirs.get("enum"), field
+        for k in ("minItems", "maxItems"):
+            if k in theirs and field == "box":
+                assert mine[k] == theirs[k], field
+        lo, hi = setting_bounds(key)
+        assert mine.get("minimum", lo) >= lo and mine.get("maximum", hi) <= hi, field
+        # the annotation itself validates like the schema says (e.g. a bool is not an int)
+        TypeAdapter(JobOptions.model_fields[field].annotation).validate_python(None)
+    # bounds come from the settings: the pipeline's 512 frames, the service's 511 prompt frame
+    props = JobOptions.model_json_schema()["properties"]
+    assert value(props["n_frames"])["maximum"] == setting_bounds("preprocess.n_frames")[1] == 512
+    assert value(props["prompt_frame"])["maximum"] == 511
+    with pytest.raises(KeyError, match="not a pipeline setting"):
+        from api_schema.settings import config_option
+
+        config_option("preprocess.no_such_key")
+
+
+def test_service_imports_neither_the_pipeline_nor_torch() -> None:
+    """Loading the whole service app (with the job options and their settings file) pulls in
+    no pipeline module, no torch, no numba, no OpenCV."""
+    code = (
+        "import sys, service.app, service.cli\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
+        "{'pipeline', 'worker', 'torch', 'numba', 'cv2'})\n"
+        "print(bad)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert res.stdout.strip() == "[]", res.stdout

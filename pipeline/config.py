@@ -9,14 +9,16 @@ module imports nothing of ours but that one, which imports nothing of ours.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
-from typing import Any, Literal, get_args
+from typing import Any, Literal, TypeVar, get_args
 
 from pydantic import Field, ValidationInfo, field_validator
 
 from pipeline.config_preprocess import PreprocessConfig, _Section
 
+_T = TypeVar("_T")
 PresetName = Literal["preview", "paper"]
 StageName = Literal["preprocess", "coarse", "refine", "tracks", "dynamic", "export"]
 STAGES: tuple[StageName, ...] = get_args(StageName)
@@ -383,6 +385,26 @@ class PipelineConfig(_Section):
                 raise ValueError(f"unknown config key {key!r}")
             node[parts[-1]] = value
         return PipelineConfig.model_validate(data)
+
+
+def layer_config(
+    cls: type[_T], section: _Section, rename: dict[str, str] | None = None, **extra: Any
+) -> _T:
+    """``cls`` (a library layer's own validated config dataclass) filled from ``section``'s
+    fields of the same names (``rename``: dataclass field -> section field; ``extra``: values
+    the section does not hold, e.g. the global seed). The section owns the user-facing
+    defaults, the dataclass the validation; a dataclass field the section lacks keeps its
+    own default."""
+    rename = rename or {}
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        name = rename.get(f.name, f.name)
+        if f.name in extra:
+            values[f.name] = extra[f.name]
+        elif name in type(section).model_fields:
+            value = getattr(section, name)
+            values[f.name] = tuple(value) if isinstance(value, list) else value
+    return cls(**values)
 
 
 def settings_schema() -> dict[str, dict[str, Any]]:

@@ -13,7 +13,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from pipeline.config import DynamicConfig
+from pipeline.config import DynamicConfig, layer_config
 from pipeline.deform import (
     DeformationNetwork,
     DeformError,
@@ -40,30 +40,12 @@ log = logging.getLogger("pipeline.stages.dynamic")
 GRAPH_NAME = "graph.npz"
 
 
-def _from_section(cls: type, cfg: DynamicConfig, rename: dict[str, str], **extra: object):
-    """``cls`` (a layer's own config dataclass) filled from the dynamic section's fields of
-    the same names (``rename``: dataclass field -> section field); the section owns the
-    user-facing defaults, the dataclass the validation. A dataclass field the section does
-    not have keeps its default."""
-    values = {}
-    for f in dataclasses.fields(cls):
-        name = rename.get(f.name, f.name)
-        if f.name in extra:
-            values[f.name] = extra[f.name]
-        elif name in DynamicConfig.model_fields:
-            value = getattr(cfg, name)
-            values[f.name] = tuple(value) if isinstance(value, list) else value
-    return cls(**values)
-
-
 def graph_config(cfg: DynamicConfig, seed: int) -> GraphConfig:
-    out: GraphConfig = _from_section(GraphConfig, cfg, {"metric": "graph"}, seed=seed)
-    return out
+    return layer_config(GraphConfig, cfg, {"metric": "graph"}, seed=seed)
 
 
 def network_config(cfg: DynamicConfig) -> DeformNetConfig:
-    out: DeformNetConfig = _from_section(DeformNetConfig, cfg, {})
-    return out
+    return layer_config(DeformNetConfig, cfg)
 
 
 def build_or_load_graph(

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.config import PipelineConfig, TracksConfig
+from pipeline.config import PipelineConfig, TracksConfig, layer_config
 from pipeline.stages.artifacts import (
     PreprocessResult,
     RefineResult,
@@ -83,20 +83,7 @@ class TracksResult:
 
 
 def track_params(cfg: TracksConfig) -> TrackParams:
-    return TrackParams(
-        method=cfg.method,
-        image=cfg.image,
-        stride=cfg.stride,
-        erode_px=cfg.erode_px,
-        fb_abs=cfg.fb_abs,
-        fb_rel=cfg.fb_rel,
-        anchor=cfg.anchor,
-        anchor_max_px=cfg.anchor_max_px,
-        boundary=cfg.boundary,
-        reseed=cfg.reseed,
-        revive=cfg.revive,
-        max_tracks=cfg.max_tracks,
-    )
+    return layer_config(TrackParams, cfg)
 
 
 def lift_seeds(

@@ -8,18 +8,21 @@ a job is never part of a public model.
 from __future__ import annotations
 
 import mimetypes
+import re
 from datetime import datetime
 from enum import Enum
 from pathlib import PurePath
 from typing import Annotated, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator
 
 from api_schema.errors import ErrorBody
 from api_schema.settings import config_option
 
 MaskMethod = Literal["auto", "alpha", "prompt", "matting", "background", "temporal"]
-Coord = Annotated[int, Field(ge=0, le=65_536)]
+# Job options take JSON numbers for integers (no "64", true or 8.0): strict, field by field,
+# so a stored record's lists still load as the box's tuple.
+Coord = Annotated[StrictInt, Field(ge=0, le=65_536)]
 StageName = Literal["preprocess", "coarse", "refine", "tracks", "dynamic", "export"]
 # the service's copy of pipeline.config.StageName (the service never imports the pipeline;
 # tests/api_schema checks the two agree)
@@ -61,12 +64,16 @@ class JobOptions(BaseModel):
         default="preview",
         description="'preview' (CPU-sized) or 'paper' (the paper's settings; GPU)",
     )
-    n_frames: int | None = config_option("preprocess.n_frames")
-    resolution: int | None = config_option("preprocess.resolution")
-    refine_steps: int | None = config_option("refine.steps", description="static refine steps")
-    dynamic_steps: int | None = config_option("dynamic.steps", description="dynamic stage steps")
-    seed: int | None = config_option("seed", le=2**31 - 1)
-    checkpoint_every: int | None = config_option("checkpoint_every", le=100_000)
+    n_frames: StrictInt | None = config_option("preprocess.n_frames")
+    resolution: StrictInt | None = config_option("preprocess.resolution")
+    refine_steps: StrictInt | None = config_option(
+        "refine.steps", description="static refine steps"
+    )
+    dynamic_steps: StrictInt | None = config_option(
+        "dynamic.steps", description="dynamic stage steps"
+    )
+    seed: StrictInt | None = config_option("seed", le=2**31 - 1)
+    checkpoint_every: StrictInt | None = config_option("checkpoint_every", le=100_000)
     until: StageName | None = Field(default=None, description="stop after this stage (inclusive)")
     mask: MaskMethod | None = config_option(
         "preprocess.mask",
@@ -84,7 +91,7 @@ class JobOptions(BaseModel):
     bg_points: list[tuple[Coord, Coord]] | None = config_option(
         "preprocess.bg_points", max_length=64, description="prompt points [x, y] on the background"
     )
-    prompt_frame: int | None = config_option(
+    prompt_frame: StrictInt | None = config_option(
         "preprocess.prompt_frame", le=511, description="sampled frame the prompt is drawn on (0)"
     )
     matting_model: str | None = Field(
@@ -115,14 +122,14 @@ class JobOptions(BaseModel):
     def _box_from_text(cls, v: object) -> object:
         # "x0,y0,x1,y1" as well as a JSON array (what `dm4d submit --set box=...` sends)
         if isinstance(v, str):
-            return [p.strip() for p in v.split(",")]
+            return [_int_text(p) for p in v.split(",")]
         return v
 
     @field_validator("fg_points", "bg_points", mode="before")
     @classmethod
     def _points_from_text(cls, v: object) -> object:
         if isinstance(v, str):  # "x,y;x,y"
-            return [[c.strip() for c in p.split(",")] for p in v.split(";") if p.strip()]
+            return [[_int_text(c) for c in p.split(",")] for p in v.split(";") if p.strip()]
         return v
 
     @field_validator("box")
@@ -133,6 +140,13 @@ class JobOptions(BaseModel):
         if v is not None and not (v[2] > v[0] and v[3] > v[1]):
             raise ValueError("the box is empty: need x1 > x0 and y1 > y0")
         return v
+
+
+def _int_text(text: str) -> int | str:
+    """A number of the documented text forms as an int; anything else stays text (and
+    fails the strict integer check with pydantic's own message)."""
+    text = text.strip()
+    return int(text) if re.fullmatch(r"-?[0-9]{1,12}", text) else text
 
 
 def model_registry_names(text: str) -> list[str]:
@@ -250,7 +264,11 @@ class WorkerPublic(BaseModel):
     hostname: str | None = None
     pid: int | None = None
     queues: list[str]
-    current_job: str | None = Field(default=None, description="dm4d job id it is running, if any")
+    current_job: str | None = Field(
+        default=None,
+        description="dm4d job id it is running, shown only to the job's owner: null when the "
+        "worker is idle or runs another key's job",
+    )
     last_heartbeat: datetime | None = None
     birth: datetime | None = None
     successful_jobs: int = 0

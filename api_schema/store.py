@@ -14,7 +14,8 @@ Keys (``p`` = prefix, default ``dm4d``)::
     p:owner:<owner>:active  set     queued/running jobs of an owner (concurrency limit)
     p:active                set     queued/running jobs of everybody (reaper scans it)
     p:stats:states          hash    state -> number of jobs in that state
-    p:idem:<owner>:<sha>    string  Idempotency-Key -> job id
+    p:idem:<owner>:<sha>    string  Idempotency-Key -> job id (the record keeps the sha, so
+                                    deleting the job releases the key)
     p:lease:<id>            string  token of the process executing a stage (SET NX PX)
 
 A terminal transition records its event id in ``terminal_event_id``; event readers close
@@ -24,6 +25,7 @@ after delivering that event (a retried job clears it and carries on in the same 
 from __future__ import annotations
 
 import json
+import re
 import secrets
 import time
 from dataclasses import dataclass
@@ -129,6 +131,9 @@ class JobRecord(BaseModel):
     last_failure: str | None = None
     terminal_event_id: str | None = None
     mask: MaskInfo | None = None
+    idempotency_sha: str | None = Field(
+        default=None, description="sha256 of the Idempotency-Key that created the job"
+    )
 
     @property
     def batch(self) -> str | None:
@@ -193,19 +198,37 @@ def decode_event(entry_id: str, fields: dict[str, str]) -> Event:
     return EventAdapter.validate_python(data)
 
 
+# Redis stream ids are ``<ms>-<seq>``, two unsigned 64-bit integers (``<ms>`` alone means
+# ``<ms>-0``); Redis refuses anything larger, so requests must be checked first.
+STREAM_ID_PART_MAX = 2**64 - 1
+STREAM_ID_MAX = f"{STREAM_ID_PART_MAX}-{STREAM_ID_PART_MAX}"
+STREAM_ID_PATTERN = r"^[0-9]{1,20}(-[0-9]{1,20})?$"
+_STREAM_ID_RE = re.compile(STREAM_ID_PATTERN)
+
+
+def parse_stream_id(value: str) -> tuple[int, int] | None:
+    """``(ms, seq)`` of a stream id, or None when ``value`` is not one Redis accepts."""
+    if not _STREAM_ID_RE.fullmatch(value):  # ASCII digits only (str.isdigit takes "²")
+        return None
+    ms, _, seq = value.partition("-")
+    parts = int(ms), int(seq or 0)
+    return parts if max(parts) <= STREAM_ID_PART_MAX else None
+
+
 def stream_id_after(a: str, b: str) -> bool:
     """True if stream id ``a`` is strictly after ``b`` (ids are ``<ms>-<seq>``)."""
 
     def parse(x: str) -> tuple[int, int]:
-        ms, _, seq = x.partition("-")
-        return int(ms), int(seq or 0)
+        parts = parse_stream_id(x)
+        if parts is None:
+            raise ValueError(f"not a stream id: {x!r}")
+        return parts
 
     return parse(a) > parse(b)
 
 
 def is_stream_id(value: str) -> bool:
-    ms, sep, seq = value.partition("-")
-    return ms.isdigit() and (not sep or seq.isdigit()) and len(value) <= 41
+    return parse_stream_id(value) is not None
 
 
 # Conditional state change + field update + event, atomically.

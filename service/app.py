@@ -25,6 +25,7 @@ from api_schema.store import Keys
 from service import artifacts_api, events_api, jobs_api, ops_api
 from service.auth import KeyRing
 from service.errors import ApiError, error_response, install_error_handlers
+from service.logs import install_log_redaction
 from service.metrics import Metrics
 from service.settings import ServiceSettings
 from service.state import AppState
@@ -77,6 +78,7 @@ class _MetricsMiddleware:
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     """Build the API. Redis clients are opened lazily (no I/O here) and closed at shutdown."""
     settings = settings or ServiceSettings()
+    install_log_redaction()  # ?access_token= must not reach the access log
     keys = settings.parsed_keys()
     metrics = Metrics()
     r = aioredis.Redis.from_url(settings.redis_url, decode_responses=True)

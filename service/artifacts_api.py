@@ -17,6 +17,10 @@ from service.ranges import file_response
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 ARTIFACT_NAME_RE = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9._-]*(/[A-Za-z0-9_-][A-Za-z0-9._-]*){0,7}$")
+# No file can have a longer name (NAME_MAX), and no artifact a longer path than we allow;
+# such names are not found without asking the file system (which would fail ENAMETOOLONG).
+MAX_NAME_PART_BYTES = 255
+MAX_NAME_BYTES = 1024
 
 
 @router.get(
@@ -34,6 +38,12 @@ def resolve_artifact(jobs_dir: Path, job_id: str, name: str) -> Path:
     plain relative paths and any path that resolves outside the folder (symlinks too)."""
     if not ARTIFACT_NAME_RE.match(name) or any(p in ("..", ".") for p in name.split("/")):
         raise ApiError(ErrorCode.invalid_artifact_name, "invalid artifact name", {"name": name})
+    if len(name) > MAX_NAME_BYTES or max(len(p) for p in name.split("/")) > MAX_NAME_PART_BYTES:
+        raise ApiError(  # the pattern admits ASCII only, so characters are bytes
+            ErrorCode.artifact_not_found,
+            "no artifact has a name this long",
+            {"name": name, "max_part_bytes": MAX_NAME_PART_BYTES, "max_bytes": MAX_NAME_BYTES},
+        )
     root = (jobs_dir / job_id).resolve()
     path = (root / name).resolve()
     if not path.is_relative_to(root) or path == root:

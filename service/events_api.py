@@ -16,11 +16,18 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Header, Query, WebSocket
 from fastapi.responses import StreamingResponse
+from pydantic import AfterValidator
 from starlette.websockets import WebSocketDisconnect
 
 from api_schema import Event, EventList, StatusEvent
 from api_schema.errors import ErrorCode
-from api_schema.store import is_job_id, is_stream_id, stream_id_after
+from api_schema.store import (
+    STREAM_ID_PART_MAX,
+    STREAM_ID_PATTERN,
+    is_job_id,
+    is_stream_id,
+    stream_id_after,
+)
 from service.auth import OwnerOrToken, websocket_owner
 from service.errors import ApiError
 from service.jobs_api import error_responses
@@ -29,7 +36,17 @@ from service.state import AppState, app_state
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/v1/jobs", tags=["events"])
 State = Annotated[AppState, Depends(app_state)]
-STREAM_ID = r"^[0-9]{1,20}(-[0-9]{1,20})?$"
+STREAM_ID = STREAM_ID_PATTERN
+
+
+def _in_redis_range(value: str | None) -> str | None:
+    """The pattern admits 20 digits; Redis takes each part only up to 2**64 - 1."""
+    if value is not None and not is_stream_id(value):
+        raise ValueError(f"each part of an event id must be at most {STREAM_ID_PART_MAX}")
+    return value
+
+
+InRange = AfterValidator(_in_redis_range)
 
 # Websocket close codes (4000-4999 are for applications).
 WS_BAD_REQUEST = 4400
@@ -92,7 +109,10 @@ async def events_ws(ws: WebSocket, job_id: str, after: str = "0-0") -> None:
         await ws.close(WS_NOT_FOUND, "job not found")
         return
     if not is_stream_id(after):
-        await ws.close(WS_BAD_REQUEST, "after must be a stream id like 1700000000000-0")
+        await ws.close(
+            WS_BAD_REQUEST,
+            f"after must be a stream id like 1700000000000-0 (parts at most {STREAM_ID_PART_MAX})",
+        )
         return
 
     async def pump() -> None:
@@ -140,8 +160,10 @@ async def events_sse(
     job_id: str,
     owner: OwnerOrToken,
     st: State,
-    after: Annotated[str | None, Query(pattern=STREAM_ID)] = None,
-    last_event_id: Annotated[str | None, Header(alias="Last-Event-ID", pattern=STREAM_ID)] = None,
+    after: Annotated[str | None, Query(pattern=STREAM_ID), InRange] = None,
+    last_event_id: Annotated[
+        str | None, Header(alias="Last-Event-ID", pattern=STREAM_ID), InRange
+    ] = None,
 ) -> StreamingResponse:
     await _owned(st, job_id, owner)
     start = last_event_id or after or "0-0"
@@ -175,7 +197,7 @@ async def events_history(
     job_id: str,
     owner: OwnerOrToken,
     st: State,
-    after: Annotated[str, Query(pattern=STREAM_ID)] = "0-0",
+    after: Annotated[str, Query(pattern=STREAM_ID), InRange] = "0-0",
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
 ) -> EventList:
     await _owned(st, job_id, owner)

@@ -270,7 +270,7 @@ async def create_job(
         if upload.path is None:  # receive_upload raised already; this narrows the type
             raise ApiError(ErrorCode.missing_video, "the request has no 'video' file part")
         probe = await run_in_threadpool(
-            probe_upload, upload.path, s.max_input_frames, 4 * s.max_upload_bytes
+            probe_upload, upload.path, s.max_input_frames, 4 * s.max_upload_bytes, upload.filename
         )
         _check_prompt(opts, probe.width, probe.height)
         await run_in_threadpool(_place_input, job_dir, upload.path, upload.filename, probe)
@@ -293,6 +293,7 @@ async def create_job(
             ),
             created_at=now,
             updated_at=now,
+            idempotency_sha=key_sha,
         )
         await st.store.create(
             rec, StatusEvent(job_id=job_id, time=now, state=JobState.queued, progress=0.0)

@@ -64,8 +64,17 @@ async def metrics(st: State) -> PlainTextResponse:
 @router.get(
     "/v1/workers",
     response_model=WorkerList,
-    summary="RQ workers serving the stage queue, with their heartbeats",
+    summary="RQ workers serving the stage queue, with their heartbeats (and your jobs they run)",
     responses=error_responses(),
 )
-async def workers(_owner: Owner, st: State) -> WorkerList:
-    return WorkerList(items=await run_in_threadpool(queueing.list_workers, st.rq, st.settings))
+async def workers(owner: Owner, st: State) -> WorkerList:
+    items = await run_in_threadpool(queueing.list_workers, st.rq, st.settings)
+    busy = [w.current_job for w in items if w.current_job]
+    mine = {r.id for r in await st.store.get_many(busy) if r is not None and r.owner == owner}
+    # another key's job id is not shown (ids are not to leak across keys)
+    return WorkerList(
+        items=[
+            w if w.current_job in mine else w.model_copy(update={"current_job": None})
+            for w in items
+        ]
+    )

@@ -49,17 +49,30 @@ def _looks_like_video(head: bytes) -> bool:
     return any(head[off : off + len(m)] == m for off, m in _MAGIC)
 
 
-def probe_upload(path: Path, max_frames: int, max_unpacked_bytes: int) -> ProbeResult:
-    """Probe ``path``; raises ``ApiError`` with the documented code when it is unusable."""
+def _reason(exc: BaseException, path: Path, filename: str) -> str:
+    """``str(exc)`` with the upload's path on this server replaced by the client's file
+    name: error bodies never show server paths."""
+    text = str(exc)
+    forms = {str(path), str(path.absolute()), str(path.resolve())}
+    for server_path in sorted(forms, key=len, reverse=True):  # the longest form first
+        text = text.replace(server_path, filename)
+    return text
+
+
+def probe_upload(
+    path: Path, max_frames: int, max_unpacked_bytes: int, filename: str = "upload"
+) -> ProbeResult:
+    """Probe ``path``; raises ``ApiError`` with the documented code when it is unusable.
+    ``filename`` (the client's name of the file) stands for ``path`` in error details."""
     size = path.stat().st_size
     if size == 0:
         raise ApiError(ErrorCode.empty_upload, "the uploaded file is empty")
     with path.open("rb") as fh:
         head = fh.read(16)
     if head.startswith(b"PK\x03\x04") or head.startswith(b"PK\x05\x06"):
-        result = _probe_zip(path, max_unpacked_bytes)
+        result = _probe_zip(path, max_unpacked_bytes, filename)
     else:
-        result = _probe_video(path, _looks_like_video(head))
+        result = _probe_video(path, _looks_like_video(head), filename)
     if result.frames > max_frames:
         raise ApiError(
             ErrorCode.video_too_long,
@@ -69,7 +82,7 @@ def probe_upload(path: Path, max_frames: int, max_unpacked_bytes: int) -> ProbeR
     return result
 
 
-def _probe_video(path: Path, known_container: bool) -> ProbeResult:
+def _probe_video(path: Path, known_container: bool, filename: str) -> ProbeResult:
     import av
 
     def bad(reason: str) -> ApiError:
@@ -86,7 +99,7 @@ def _probe_video(path: Path, known_container: bool) -> ProbeResult:
     try:
         container = av.open(str(path))
     except (av.FFmpegError, IndexError, ValueError, OSError) as exc:
-        raise bad(f"cannot open: {exc}") from None
+        raise bad(f"cannot open: {_reason(exc, path, filename)}") from None
     try:
         if not container.streams.video:
             raise bad("no video stream")
@@ -104,7 +117,9 @@ def _probe_video(path: Path, known_container: bool) -> ProbeResult:
                         first = frame
                         break
         except (av.FFmpegError, ValueError) as exc:
-            raise bad(f"demux failed after {packets} packets: {exc}") from None
+            raise bad(
+                f"demux failed after {packets} packets: {_reason(exc, path, filename)}"
+            ) from None
         if first is None:
             # an intra-coded stream may need more than one packet; flush the decoder
             try:
@@ -135,7 +150,7 @@ def _frame_members(zf: zipfile.ZipFile) -> list[zipfile.ZipInfo]:
     return sorted(out, key=lambda i: i.filename)
 
 
-def _probe_zip(path: Path, max_unpacked_bytes: int) -> ProbeResult:
+def _probe_zip(path: Path, max_unpacked_bytes: int, filename: str) -> ProbeResult:
     import cv2
     import numpy as np
 
@@ -159,7 +174,7 @@ def _probe_zip(path: Path, max_unpacked_bytes: int) -> ProbeResult:
         raise ApiError(
             ErrorCode.truncated_video,
             "the frame archive is truncated or corrupt",
-            {"reason": str(exc)},
+            {"reason": _reason(exc, path, filename)},
         ) from None
     if bad is not None:
         raise ApiError(ErrorCode.truncated_video, "the frame archive is corrupt", {"member": bad})

@@ -18,11 +18,13 @@ from pydantic import BaseModel
 from api_schema import ArtifactPublic, Event, JobState
 from api_schema.store import (
     EVENTS_MAXLEN,
+    STREAM_ID_MAX,
     TRANSITION_LUA,
     JobRecord,
     Keys,
     decode_event,
     encode_event,
+    parse_stream_id,
     transition_argv,
 )
 
@@ -120,6 +122,8 @@ class JobStore:
             pipe.srem(k.active(), record.id)
             pipe.hincrby(k.stats(), record.state.value, -1)
             await pipe.execute()
+        if record.idempotency_sha:  # a new request with the key makes a new job
+            await self.release_idempotency(record.owner, record.idempotency_sha, record.id)
 
     async def page(
         self, owner: str, batch: str | None, cursor: str | None, count: int
@@ -155,6 +159,8 @@ class JobStore:
 
     # -- events -------------------------------------------------------------------------
     async def events_after(self, job_id: str, after: str, count: int) -> list[Event]:
+        if parse_stream_id(after) == parse_stream_id(STREAM_ID_MAX):
+            return []  # nothing follows the largest id (Redis refuses an empty interval)
         start = f"({after}" if after not in ("", "0", "0-0") else "-"
         entries: Any = await self.r.xrange(self.keys.events(job_id), start, "+", count=count)
         return [decode_event(str(eid), fields) for eid, fields in entries]

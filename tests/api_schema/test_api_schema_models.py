@@ -102,9 +102,15 @@ def test_job_options_bounds_and_unknown_keys() -> None:
         {"until": "paint"},
         {"preset": "fast"},
         {"colour": 1},
+        {"n_frames": True},
+        {"n_frames": "64"},
+        {"seed": 3.0},
+        {"box": [1, 2, "3", 4]},
     ):
         with pytest.raises(ValidationError):
             JobOptions.model_validate(bad)
+        with pytest.raises(ValidationError):
+            JobOptions.model_validate_json(json.dumps(bad))
     opts = JobOptions.model_validate({"n_frames": 512, "until": "refine", "batch": "b-1.x"})
     assert opts.n_frames == 512 and opts.until == "refine"
 
@@ -147,6 +153,9 @@ def test_ids() -> None:
     assert not stream_id_after("10-0", "10-0") and stream_id_after("2-0", "0")
     assert is_stream_id("1700000000000-3") and is_stream_id("0") and not is_stream_id("1-x")
     assert not is_stream_id("$") and not is_stream_id("")
+    # Redis's range: two unsigned 64-bit integers, ASCII digits
+    assert is_stream_id(f"{2**64 - 1}-{2**64 - 1}") and not is_stream_id(f"{2**64}-0")
+    assert not is_stream_id(f"1-{2**64}") and not is_stream_id("\u00b2-0")
 
 
 def test_transition_argv_layout() -> None:

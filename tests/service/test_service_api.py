@@ -4,12 +4,15 @@ Range downloads, error bodies."""
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
+import time
 import zipfile
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import httpx
 import pytest
@@ -353,3 +356,173 @@ def test_prompt_options_are_checked_against_the_video_frame(
         opts = ok.json()["options"]
         assert opts["box"] == [8, 4, 56, 44] and opts["fg_points"] == [[32, 24]]
         assert [j["id"] for j in c.get("/v1/jobs").json()["items"]] == [ok.json()["id"]]
+
+
+# -- hardening ---------------------------------------------------------------------------
+U64 = 2**64
+
+
+def test_event_ids_outside_redis_range_are_rejected(stack: Stack, videos: dict[str, Path]) -> None:
+    """Redis stream ids are two unsigned 64-bit integers: anything else is a 422 (HTTP) or a
+    4400 close (websocket), never a 500 or a dropped socket."""
+    with stack.client() as c:
+        jid = post(c, videos["good"]).json()["id"]
+        bad_ids = [f"{U64}-0", f"0-{U64}", f"{U64}", "99999999999999999999-1", "\u00b2-0"]
+        for bad in bad_ids:
+            for route in ("history", "sse"):
+                r = c.get(f"/v1/jobs/{jid}/events/{route}", params={"after": bad})
+                body = assert_error(r, 422, "validation_error")
+                assert body["detail"]["errors"][0]["loc"] == ["query", "after"], body
+        r = c.get(f"/v1/jobs/{jid}/events/sse", headers={"Last-Event-ID": f"{U64}-0"})
+        body = assert_error(r, 422, "validation_error")
+        assert body["detail"]["errors"][0]["loc"] == ["header", "Last-Event-ID"]
+        # the largest ids Redis has are fine: nothing comes after them
+        for top in (f"{U64 - 1}-{U64 - 1}", f"{U64 - 1}", f"{U64 - 1}-7"):
+            page = c.get(f"/v1/jobs/{jid}/events/history", params={"after": top})
+            assert page.status_code == 200, page.text
+            assert page.json() == {"items": [], "last_id": None, "terminal": False}
+    base = f"ws://127.0.0.1:{stack.api.port}/v1/jobs/{jid}/events"
+    for bad in [*bad_ids, "", "-", "1-", "1-2-3", "$"]:
+        with pytest.raises(ConnectionClosedError) as exc:
+            with connect(
+                f"{base}?after={quote(bad)}",
+                additional_headers={"Authorization": f"Bearer {ALICE}"},
+            ) as ws:
+                ws.recv(timeout=5)
+        assert exc.value.rcvd is not None and exc.value.rcvd.code == 4400, (bad, exc.value)
+
+
+def test_overlong_artifact_names_are_not_found(stack: Stack, videos: dict[str, Path]) -> None:
+    with stack.client() as c:
+        jid = post(c, videos["good"]).json()["id"]
+        url = f"/v1/jobs/{jid}/artifacts/"
+        for name in ("a" * 300, "export/" + "b" * 256, "/".join(["c" * 200] * 6)):
+            body = assert_error(c.get(url + name), 404, "artifact_not_found")
+            assert body["detail"]["max_part_bytes"] == 255 and body["detail"]["max_bytes"] == 1024
+        body = assert_error(c.get(url + "export/" + "d" * 255), 404, "artifact_not_found")
+        assert body["detail"] == {"name": "export/" + "d" * 255}  # a long but possible name
+
+
+def test_job_options_are_strict(stack: Stack, videos: dict[str, Path]) -> None:
+    """Numbers must be JSON numbers (no strings, booleans or floats); the documented text
+    forms of box and points still work."""
+    with stack.client() as c:
+        for bad in (
+            {"n_frames": True},
+            {"n_frames": "64"},
+            {"n_frames": 8.0},
+            {"seed": False},
+            {"refine_steps": "7"},
+            {"box": ["8", "4", "56", "44"]},
+            {"box": [8, 4, True, 44]},
+            {"fg_points": [["32", "24"]]},
+            {"box": "8,4,56.5,44"},
+        ):
+            body = assert_error(post(c, videos["good"], bad), 422, "invalid_options")
+            assert body["detail"]["errors"][0]["loc"][0] == next(iter(bad)), (bad, body)
+        ok = post(
+            c, videos["good"], {"n_frames": 8, "box": " 8, 4,56,44", "fg_points": "32,24;1,2"}
+        )
+        assert ok.status_code == 201, ok.text
+        opts = ok.json()["options"]
+        assert opts["n_frames"] == 8 and opts["box"] == [8, 4, 56, 44]
+        assert opts["fg_points"] == [[32, 24], [1, 2]]
+
+
+def test_deleting_a_job_releases_its_idempotency_key(stack: Stack, videos: dict[str, Path]) -> None:
+    key = {"Idempotency-Key": "upload-42"}
+    with stack.client() as c:
+        first = post(c, videos["good"], {}, headers=key)
+        assert first.status_code == 201
+        jid = first.json()["id"]
+        assert c.post(f"/v1/jobs/{jid}/cancel").json()["state"] == "canceled"
+        assert c.delete(f"/v1/jobs/{jid}").status_code == 204
+        again = post(c, videos["good"], {}, headers=key)
+        assert again.status_code == 201, again.text
+        assert again.json()["id"] != jid and "idempotent-replayed" not in again.headers
+        replay = post(c, videos["good"], {}, headers=key)  # the key now names the new job
+        assert replay.status_code == 200 and replay.json()["id"] == again.json()["id"]
+    idem = f"dm4d:idem:alice:{hashlib.sha256(b'upload-42').hexdigest()}"
+    assert redis.Redis.from_url(stack.redis_url).get(idem) == again.json()["id"].encode()
+
+
+def test_query_tokens_are_redacted_from_logs(stack: Stack) -> None:
+    """uvicorn's access and websocket lines and our own loggers go through the filter the
+    app installs; a real access-log record is formatted as uvicorn formats it."""
+    import logging
+
+    from uvicorn.logging import AccessFormatter
+
+    access = logging.getLogger("uvicorn.access")
+    record = access.makeRecord(
+        access.name,
+        logging.INFO,
+        __file__,
+        1,
+        '%s - "%s %s HTTP/%s" %d',
+        (
+            "127.0.0.1:5000",
+            "GET",
+            f"/v1/jobs/x/events/sse?after=1-0&access_token={ALICE}&api_key=k1&x=token",
+            "1.1",
+            200,
+        ),
+        None,
+    )
+    assert access.filter(record)
+    line = AccessFormatter('%(client_addr)s - "%(request_line)s" %(status_code)s').format(record)
+    assert line == (
+        '127.0.0.1:5000 - "GET /v1/jobs/x/events/sse?after=1-0&access_token=[redacted]'
+        '&api_key=[redacted]&x=token HTTP/1.1" 200 OK'
+    )
+    # a real request, as uvicorn logs it (the websocket line goes to uvicorn.error)
+    lines: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, rec: logging.LogRecord) -> None:
+            lines.append(self.format(rec))
+
+    keep = Keep()
+    for name in ("uvicorn.access", "uvicorn.error", "service.events_api"):
+        logging.getLogger(name).addHandler(keep)
+    old = access.level, logging.getLogger("uvicorn.error").level
+    access.setLevel(logging.INFO)
+    logging.getLogger("uvicorn.error").setLevel(logging.INFO)
+    try:
+        with stack.client(None) as c:
+            c.get("/v1/jobs", params={"access_token": ALICE, "limit": 5})
+        with pytest.raises(ConnectionClosedError):
+            with connect(
+                f"ws://127.0.0.1:{stack.api.port}/v1/jobs/0123456789abcdef0123456/events"
+                f"?access_token={ALICE}&Token=t2"
+            ) as ws:
+                ws.recv(timeout=5)
+        logging.getLogger("service.events_api").warning("GET %s", f"/x?token={BOB}")
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and not any("WebSocket" in ln for ln in lines):
+            time.sleep(0.02)
+    finally:
+        for name in ("uvicorn.access", "uvicorn.error", "service.events_api"):
+            logging.getLogger(name).removeHandler(keep)
+        access.setLevel(old[0])
+        logging.getLogger("uvicorn.error").setLevel(old[1])
+    text = "\n".join(lines)
+    assert "GET /v1/jobs?access_token=[redacted]&limit=5" in text, text
+    assert "events?access_token=[redacted]&Token=[redacted]" in text, text
+    assert "/x?token=[redacted]" in text, text
+    assert ALICE not in text and BOB not in text and "t2" not in text
+
+
+def test_probe_errors_carry_no_server_paths(stack: Stack, videos: dict[str, Path]) -> None:
+    data_dir = str(stack.data_dir.resolve())
+    with stack.client() as c:
+        for video, status, code in (
+            (videos["text"], 415, "not_a_video"),
+            (videos["truncated"], 422, "truncated_video"),
+        ):
+            r = post(c, video, name="my clip.mp4")
+            body = assert_error(r, status, code)
+            assert data_dir not in r.text and "/" + stack.data_dir.name + "/" not in r.text, body
+            assert "upload.bin" not in r.text, body
+        body = assert_error(post(c, videos["text"], name="my clip.mp4"), 415, "not_a_video")
+        assert "my_clip.mp4" in body["detail"]["reason"], body

@@ -15,7 +15,7 @@ from typing import Any
 
 import httpx
 import pytest
-from svc_stack import ALICE, Stack
+from svc_stack import ALICE, BOB, Stack
 from websockets.sync.client import connect
 
 pytestmark = pytest.mark.redis
@@ -279,3 +279,20 @@ def test_graceful_shutdown_checkpoints_and_requeues(stack: Stack, videos: dict[s
     assert len(retry) == 1 and retry[0]["reason"] == "shutdown"
     # stopped at the next step and checkpointed there (not at a multiple of 100)
     assert 7 <= retry[0]["resumed_from_step"] < 100
+
+
+def test_workers_show_a_job_id_to_its_owner_only(stack: Stack, videos: dict[str, Path]) -> None:
+    stack.start_worker()
+    jid = create(stack, videos["good"], refine_steps=3, dynamic_steps=2000)["id"]
+    wait_for(stack, jid, lambda j: j["stage"] == "dynamic")
+    with stack.client() as c:
+        mine = c.get("/v1/workers").json()["items"]
+    with stack.client(BOB) as c:
+        theirs = c.get("/v1/workers").json()["items"]
+    assert [w["current_job"] for w in mine] == [jid]
+    assert [w["current_job"] for w in theirs] == [None]
+    assert [w["name"] for w in theirs] == [w["name"] for w in mine]  # the rest is shown
+    assert theirs[0]["state"] == mine[0]["state"] == "busy"
+    with stack.client() as c:
+        assert c.post(f"/v1/jobs/{jid}/cancel").status_code == 202
+    wait_for(stack, jid, lambda j: j["state"] in TERMINAL, timeout=10)

@@ -37,6 +37,13 @@ class CoarseConfig(_Section):
     target_faces: int = Field(
         3000, ge=100, le=2_000_000, description="faces after decimation (6 Gaussians each)"
     )
+    decimation: Literal["shortest_edge", "qslim"] = Field(
+        "shortest_edge",
+        description="edge collapse down to target_faces: shortest_edge keeps the edges near "
+        "one length (a tube keeps small triangles along its length, so it can bend); qslim "
+        "(quadric error) keeps the shape with fewer faces but leaves body-long needle "
+        "triangles on cylinders (docs/tracks.md §6)",
+    )
 
 
 class RefineConfig(_Section):

@@ -91,6 +91,7 @@ def inflate_silhouette(
     inflation: float = 1.0,
     smooth_iters: int = 12,
     target_faces: int = 4000,
+    decimation: remesh.DecimationMethod = "shortest_edge",
 ) -> InflateResult:
     """Watertight outward mesh whose projection through ``camera`` covers ``mask``."""
     from skimage import measure
@@ -139,7 +140,7 @@ def inflate_silhouette(
     n_mc = len(faces)
     world = remesh.taubin_smooth(world, faces, iterations=smooth_iters)
     t3 = time.perf_counter()
-    world, faces = remesh.decimate(world, faces, target_faces)
+    world, faces = remesh.decimate(world, faces, target_faces, decimation)
     t4 = time.perf_counter()
     faces = remesh.orient_outward(world, faces)
     info = {

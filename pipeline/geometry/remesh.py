@@ -1,13 +1,17 @@
 """Mesh clean-up for coarse meshes: Taubin smoothing, decimation, orientation, components.
 
 Pure numpy/scipy functions on (verts [V, 3] float64, faces [F, 3] int64) arrays. Decimation
-uses libigl's quadric edge collapse (``igl.qslim``), falling back to shortest-edge collapse
-(``igl.decimate``) when qslim cannot reach the target.
+is libigl's shortest-edge collapse (``igl.decimate``, the default: it keeps the edges near one
+length, so a cylinder stays a tube of small triangles that can bend) or its quadric edge
+collapse (``igl.qslim``: fewer faces for the same shape error, but along a cylinder it leaves
+needle triangles as long as the body; falls back to shortest-edge when it cannot reach the
+target).
 """
 
 from __future__ import annotations
 
 import logging
+from typing import Literal, get_args
 
 import numpy as np
 import scipy.sparse as sp
@@ -107,19 +111,32 @@ def drop_small_components(
     return remove_unreferenced(v, f[keep])
 
 
+DecimationMethod = Literal["shortest_edge", "qslim"]
+DECIMATION_METHODS: tuple[DecimationMethod, ...] = get_args(DecimationMethod)
+
+
 def decimate(
-    verts: np.ndarray, faces: np.ndarray, target_faces: int
+    verts: np.ndarray,
+    faces: np.ndarray,
+    target_faces: int,
+    method: DecimationMethod = "shortest_edge",
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Collapse edges until about ``target_faces`` faces remain (no-op if already fewer)."""
+    """Collapse edges until about ``target_faces`` faces remain (no-op if already fewer);
+    ``method``: see the module docstring."""
     import igl
 
     v, f = _check(verts, faces)
     if target_faces < 4:
         raise ValueError(f"target_faces must be >= 4, got {target_faces}")
+    if method not in DECIMATION_METHODS:
+        raise ValueError(f"method must be one of {DECIMATION_METHODS}, got {method!r}")
     if len(f) <= target_faces:
         return v, f
     V = np.asfortranarray(v)
     F = np.asfortranarray(f.astype(np.int32))
+    if method == "shortest_edge":
+        U, G, _, _ = igl.decimate(V, F, int(target_faces))
+        return remove_unreferenced(np.asarray(U, np.float64), np.asarray(G, np.int64))
     U, G, _, _ = igl.qslim(V, F, int(target_faces))
     if len(G) > 1.1 * target_faces or len(G) == 0:
         log.debug("qslim stopped at %d faces; trying shortest-edge decimation", len(G))

@@ -104,12 +104,13 @@ def provided_mesh(
     *,
     radius: float,
     target_faces: int,
+    decimation: remesh.DecimationMethod = "shortest_edge",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     v, f, colors = load_mesh_file(path)
     v = normalise_to_sphere(v, radius)
     f = remesh.orient_outward(v, f)
     if len(f) > target_faces:
-        v, f = remesh.decimate(v, f, target_faces)
+        v, f = remesh.decimate(v, f, target_faces, decimation)
         f = remesh.orient_outward(v, f)
         colors = None  # decimation drops the vertex correspondence
     if colors is None:
@@ -135,6 +136,7 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> CoarseResu
                     inflation=cfg.inflation,
                     smooth_iters=cfg.smooth_iters,
                     target_faces=cfg.target_faces,
+                    decimation=cfg.decimation,
                 )
             except InflateError as exc:
                 raise CoarseMeshFailed(f"cannot inflate the reference silhouette: {exc}") from exc
@@ -151,6 +153,7 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> CoarseResu
                 mask0,
                 radius=pre.record.object_radius,
                 target_faces=cfg.target_faces,
+                decimation=cfg.decimation,
             )
             info = {"source": str(cfg.mesh_path)}
     if ctx.should_stop():

@@ -62,10 +62,15 @@ def test_inflated_mesh_is_closed_outward_and_matches_the_silhouette(shape):
     assert 1800 <= len(f) <= 2000
     assert remesh.is_watertight(f) and res.info["watertight"]
     assert remesh.signed_volume(v, f) > 0
-    # Outward: face normals point away from the centroid on average (strongly for a disk).
+    # Outward, exactly: each edge is walked once in each direction by its two faces (one
+    # consistent winding) and the enclosed volume is positive, so every face faces out.
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    assert len({(int(a), int(b)) for a, b in e}) == len(e)  # no directed edge twice
+    # and, as a picture of it, most normals point away from the centroid (the blob's
+    # concave waist holds the rest)
     c = v[f].mean(1)
     n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    assert np.mean(np.einsum("ij,ij->i", n, c - v.mean(0)) > 0) > 0.95
+    assert np.mean(np.einsum("ij,ij->i", n, c - v.mean(0)) > 0) > 0.9
     assert mask_iou(mesh_silhouette(v, f, cam), m) >= 0.97
     # World convention: front (towards the camera on +Z) and back mirror each other.
     assert v[:, 2].max() == pytest.approx(-v[:, 2].min(), rel=0.1)

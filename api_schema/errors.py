@@ -31,10 +31,14 @@ class ErrorCode(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
     method_not_allowed = "method_not_allowed"
     # upload content
     upload_too_large = "upload_too_large"
+    archive_too_large = "archive_too_large"
+    archive_too_many_members = "archive_too_many_members"
+    disk_quota_exceeded = "disk_quota_exceeded"
     empty_upload = "empty_upload"
     not_a_video = "not_a_video"
     truncated_video = "truncated_video"
     video_too_long = "video_too_long"
+    frame_too_large = "frame_too_large"
     prompt_outside_frame = "prompt_outside_frame"
     # state conflicts and limits
     job_not_cancelable = "job_not_cancelable"
@@ -67,6 +71,9 @@ ERROR_STATUS: dict[ErrorCode, int] = {
     ErrorCode.job_active: 409,
     ErrorCode.idempotency_in_progress: 409,
     ErrorCode.upload_too_large: 413,
+    ErrorCode.archive_too_large: 413,
+    ErrorCode.archive_too_many_members: 413,
+    ErrorCode.disk_quota_exceeded: 413,
     ErrorCode.unsupported_media_type: 415,
     ErrorCode.not_a_video: 415,
     ErrorCode.range_not_satisfiable: 416,
@@ -76,6 +83,7 @@ ERROR_STATUS: dict[ErrorCode, int] = {
     ErrorCode.empty_upload: 422,
     ErrorCode.truncated_video: 422,
     ErrorCode.video_too_long: 422,
+    ErrorCode.frame_too_large: 422,
     ErrorCode.prompt_outside_frame: 422,
     ErrorCode.too_many_jobs: 429,
     ErrorCode.internal_error: 500,

@@ -283,6 +283,30 @@ class Health(BaseModel):
     status: Literal["ok"]
 
 
+class SupervisedProcess(BaseModel):
+    """One process ``dm4d serve`` watches and restarts (``Readiness.processes``)."""
+
+    role: Literal["redis", "api", "worker", "reaper"]
+    state: Literal["running", "restarting", "stopped"] = Field(
+        description="running; restarting (dead, its restart is due after the backoff); "
+        "stopped (serve is shutting down)"
+    )
+    restarts: int = Field(ge=0, description="times serve restarted it")
+    last_exit: int | None = Field(
+        default=None,
+        description="exit status of its last death (negative: killed by that signal)",
+    )
+    up_since: datetime | None = Field(default=None, description="start of the running process")
+
+
 class Readiness(BaseModel):
     status: Literal["ready"]
     redis_ms: float
+    restarts: dict[str, int] | None = Field(
+        default=None,
+        description="under `dm4d serve` only: restarts per supervised process (`redis`, "
+        "`api`, `worker-0`, ..., `reaper`); null for a standalone `dm4d api`",
+    )
+    processes: dict[str, SupervisedProcess] | None = Field(
+        default=None, description="under `dm4d serve` only: each supervised process"
+    )

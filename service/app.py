@@ -24,6 +24,7 @@ from api_schema.errors import ErrorCode
 from api_schema.store import Keys
 from service import artifacts_api, events_api, jobs_api, ops_api
 from service.auth import KeyRing
+from service.disk import private_dir
 from service.errors import ApiError, error_response, install_error_handlers
 from service.logs import install_log_redaction
 from service.metrics import Metrics
@@ -97,7 +98,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
-        settings.jobs_dir.mkdir(parents=True, exist_ok=True)
+        private_dir(settings.jobs_dir)
         log.info(
             "dm4d API: %d API key(s), mode %s, data in %s",
             len(keys),

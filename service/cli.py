@@ -119,9 +119,22 @@ def _wait_ready(url: str, timeout_s: float, procs: list[Any]) -> bool:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from service.embedded import RedisServer, spawn, stop_process
+    from service.embedded import RedisServer, spawn
+    from service.supervisor import (
+        STATUS_ENV,
+        STATUS_FILE,
+        STORM_EXIT,
+        Child,
+        RestartPolicy,
+        Supervisor,
+    )
 
     logging.getLogger("httpx").setLevel(logging.WARNING)
+    try:
+        policy = RestartPolicy.from_env(os.environ)
+    except ValueError as exc:
+        _err(str(exc))
+        return 2
     if args.port == 0:
         from service.embedded import free_port
 
@@ -142,22 +155,68 @@ def _serve(args: argparse.Namespace) -> int:
     if not env.get("REDIS_URL"):
         redis_server = RedisServer(data_dir / "redis").start()
         env["REDIS_URL"] = redis_server.url
+    status_path = data_dir / STATUS_FILE
+    env[STATUS_ENV] = str(status_path)  # the API's /readyz reads the restart counts there
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    say = _ServeLog(logs / "serve.log")
+    hooks = _RedisHooks(env["REDIS_URL"], env.get("DM4D_QUEUE", "dm4d"))
+    sup = Supervisor(policy, status_path, say, redis_ok=hooks.ping)
     cli = dm4d_argv()
-    api = spawn([*cli, "api", "--host", args.host, "--port", str(args.port)], env, logs / "api.log")
-    workers = [
-        spawn([*cli, "worker", "--name", f"local-{i}-{os.getpid()}"], env, logs / f"worker-{i}.log")
-        for i in range(max(args.workers, 1))
-    ]
-    reaper = spawn([*cli, "worker", "--reaper"], env, logs / "reaper.log")
-    children = [api, *workers, reaper]
-    names = {api.pid: "api", reaper.pid: "reaper"} | {w.pid: "worker" for w in workers}
+    if redis_server is not None:
+        server = redis_server
+        sup.add(
+            Child(
+                "redis",
+                "redis",
+                launch=lambda n: _started(server.start()),
+                log_name=f"{data_dir / 'redis'}/redis.log",
+                proc=redis_server.proc,
+            )
+        )
+    api_argv = [*cli, "api", "--host", args.host, "--port", str(args.port)]
+    sup.add(
+        Child(
+            "api",
+            "api",
+            launch=lambda n: spawn(api_argv, env, logs / "api.log"),
+            log_name=f"{logs}/api.log",
+        )
+    )
+    for i in range(max(args.workers, 1)):
+
+        def launch_worker(n: int, i: int = i) -> Any:
+            name = _worker_name(i, n)
+            return spawn([*cli, "worker", "--name", name], env, logs / f"worker-{i}.log")
+
+        def forget_worker(c: Child, i: int = i) -> None:  # the dead one's registration
+            hooks.forget_worker(_worker_name(i, c.incarnation))
+
+        sup.add(
+            Child(
+                f"worker-{i}",
+                "worker",
+                launch=launch_worker,
+                log_name=f"{logs}/worker-{i}.log",
+                stop_timeout_s=60.0,
+                before_restart=forget_worker,
+            )
+        )
+    sup.add(
+        Child(
+            "reaper",
+            "reaper",
+            launch=lambda n: spawn([*cli, "worker", "--reaper"], env, logs / "reaper.log"),
+            log_name=f"{logs}/reaper.log",
+            before_restart=lambda c: hooks.release_scheduler_lock(),
+        )
+    )
     url = f"http://{args.host}:{args.port}"
     code = 0
     try:
-        if not _wait_ready(url, 60.0, children):
+        sup.start_all()
+        if not _wait_ready(url, 60.0, sup.procs()):
             _err(f"the API did not come up; see {logs}/api.log")
             code = 1
         else:
@@ -165,6 +224,7 @@ def _serve(args: argparse.Namespace) -> int:
             if key:
                 _out(f"API key (development mode): {key}")
                 _out(f"dashboard: {url}/dashboard#key={key}")
+            demo_code: list[int] = []
             if args.demo is not None:
                 demo = argparse.Namespace(
                     video=args.demo,
@@ -175,27 +235,97 @@ def _serve(args: argparse.Namespace) -> int:
                     set=args.set,
                     idempotency_key=None,
                 )
-                code = _submit(demo)
-                stop.set()
+                # the demo runs beside the supervisor, which keeps the main thread (it
+                # forks the restarted children and receives the signals)
+                threading.Thread(
+                    target=_run_demo, args=(demo, demo_code, stop), daemon=True
+                ).start()
             else:
                 _out("press Ctrl-C to stop")
-            while not stop.wait(0.5):
-                dead = [p for p in children if p.poll() is not None]
-                if dead:
-                    _err(f"the {names[dead[0].pid]} process exited; stopping (see {logs})")
-                    code = 1
-                    break
+            code = sup.run(stop)
+            if code == STORM_EXIT:
+                _err("dm4d serve gave up restarting; stopping everything")
+            elif args.demo is not None:
+                code = demo_code[0] if demo_code else 1
     finally:
         _err("stopping: API, workers (checkpointing), reaper, redis")
-        stop_process(api, 10.0)
-        for w in workers:  # warm shutdown: running stages checkpoint and requeue
-            w.send_signal(signal.SIGTERM)
-        for w in workers:
-            stop_process(w, 60.0)
-        stop_process(reaper, 10.0)
-        if redis_server is not None:
-            redis_server.stop()
+        sup.stop_all()
+        hooks.close()
+        say.close()
     return code
+
+
+def _worker_name(i: int, incarnation: int) -> str:
+    """A restarted worker gets a new name: RQ refuses a name whose registration lives."""
+    base = f"local-{i}-{os.getpid()}"
+    return base if incarnation == 0 else f"{base}-{incarnation}"
+
+
+def _started(server: Any) -> Any:
+    return server.proc
+
+
+def _run_demo(demo: argparse.Namespace, result: list[int], stop: threading.Event) -> None:
+    try:
+        result.append(_submit(demo))
+    except Exception:  # noqa: BLE001 - reported, and serve stops
+        log.exception("the demo failed")
+        result.append(1)
+    finally:
+        stop.set()
+
+
+class _ServeLog:
+    """The supervisor's messages: on stderr and appended to ``<logs>/serve.log``."""
+
+    def __init__(self, path: Path) -> None:
+        self.file = path.open("a", encoding="utf-8")
+
+    def __call__(self, text: str) -> None:
+        _err(f"dm4d serve: {text}")
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        self.file.write(f"{stamp} {text}\n")
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+class _RedisHooks:
+    """The supervisor's few Redis calls (short timeouts; every failure is the caller's to
+    ignore): is Redis answering, forget a dead worker, release a dead reaper's lock."""
+
+    def __init__(self, url: str, queue: str) -> None:
+        self.url = url
+        self.queue = queue
+        self._conn: Any = None
+
+    @property
+    def conn(self) -> Any:
+        if self._conn is None:
+            import redis
+
+            self._conn = redis.Redis.from_url(
+                self.url, socket_timeout=1.0, socket_connect_timeout=1.0
+            )
+        return self._conn
+
+    def ping(self) -> bool:
+        return bool(self.conn.ping())
+
+    def forget_worker(self, name: str) -> None:
+        from service.queueing import forget_worker
+
+        forget_worker(self.conn, name)
+
+    def release_scheduler_lock(self) -> None:
+        from service.queueing import release_scheduler_lock
+
+        release_scheduler_lock(self.conn, self.queue)
+
+    def close(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
 
 
 # -- dm4d submit ---------------------------------------------------------------------------

@@ -20,7 +20,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from api_schema.procs import set_parent_death_signal
+from api_schema.procs import load_prctl, set_parent_death_signal
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,7 @@ def spawn(
     argv: Sequence[str], env: dict[str, str] | None = None, log_path: Path | None = None
 ) -> subprocess.Popen[bytes]:
     """A child in its own session that gets SIGTERM when this process dies."""
+    load_prctl()  # resolved here, so the child (between fork and exec) only calls it
     out = log_path.open("ab") if log_path else None
     try:
         return subprocess.Popen(

@@ -5,33 +5,29 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
 import shutil
-from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from pydantic import ValidationError
 
 from api_schema import (
     ArtifactPublic,
     ErrorBody,
     InputInfo,
     JobList,
-    JobOptions,
     JobPublic,
     JobState,
     LogEvent,
     StatusEvent,
 )
 from api_schema.errors import ERROR_STATUS, ErrorCode
-from api_schema.jobs import StageProgress, model_registry_names
+from api_schema.jobs import StageProgress
 from api_schema.store import JobRecord, encode_fields, is_job_id, new_job_id, utcnow
-from service import queueing
+from service import job_input, queueing
 from service.auth import Owner
 from service.errors import ApiError
-from service.probe import ProbeResult, probe_upload, unpack_frames
+from service.probe import probe_upload
 from service.state import AppState, app_state
 from service.uploads import receive_upload
 
@@ -132,79 +128,6 @@ _CREATE_BODY = {
 }
 
 
-def _parse_options(raw: str | None, st: AppState) -> JobOptions:
-    try:
-        opts = JobOptions.model_validate_json(raw) if raw and raw.strip() else JobOptions()
-    except ValidationError as exc:
-        errors = [{"loc": list(e["loc"]), "msg": e["msg"], "type": e["type"]} for e in exc.errors()]
-        raise ApiError(
-            ErrorCode.invalid_options, "the job options are invalid", {"errors": errors}
-        ) from None
-    s = st.settings
-    if opts.n_frames is not None and opts.n_frames > s.max_frames:
-        raise ApiError(
-            ErrorCode.invalid_options,
-            f"n_frames must be at most {s.max_frames} on this server",
-            {"errors": [{"loc": ["n_frames"], "msg": f"at most {s.max_frames}", "type": "limit"}]},
-        )
-    if opts.matting_model is not None and opts.matting_model not in model_registry_names(
-        s.matting_models
-    ):
-        raise ApiError(
-            ErrorCode.invalid_options,
-            f"matting_model {opts.matting_model!r} is not registered on this server",
-            {"errors": [{"loc": ["matting_model"], "msg": "unknown model", "type": "value_error"}]},
-        )
-    if opts.until is not None and opts.until not in s.stages:
-        raise ApiError(
-            ErrorCode.invalid_options,
-            f"until={opts.until!r} is not a stage this server runs ({s.stages})",
-            {"errors": [{"loc": ["until"], "msg": "unknown stage", "type": "value_error"}]},
-        )
-    return opts
-
-
-def _check_prompt(opts: JobOptions, width: int | None, height: int | None) -> None:
-    """A prompt box or point must lie inside the probed frame size (422 otherwise)."""
-    if width is None or height is None:
-        return
-    bad: list[dict] = []
-    if opts.box is not None:
-        x0, y0, x1, y1 = opts.box
-        if not (x1 > x0 and y1 > y0):
-            bad.append({"loc": ["box"], "msg": "empty: need x1 > x0 and y1 > y0"})
-        elif x1 > width or y1 > height:
-            bad.append({"loc": ["box"], "msg": f"outside the {width}x{height} frame"})
-    for name in ("fg_points", "bg_points"):
-        for i, (x, y) in enumerate(getattr(opts, name) or []):
-            if x >= width or y >= height:
-                bad.append({"loc": [name, i], "msg": f"outside the {width}x{height} frame"})
-    if bad:
-        raise ApiError(
-            ErrorCode.prompt_outside_frame,
-            f"the prompt does not lie inside the {width}x{height} video frame "
-            "(source pixels, x0,y0 inclusive, x1,y1 exclusive)",
-            {"errors": bad, "width": width, "height": height},
-        )
-
-
-def _stages_for(opts: JobOptions, st: AppState) -> list[str]:
-    stages = list(st.settings.stages)
-    if opts.until is not None:
-        stages = stages[: stages.index(opts.until) + 1]
-    return stages
-
-
-def _place_input(job_dir: Path, upload_path: Path, filename: str, probe: ProbeResult) -> None:
-    inp = job_dir / "input"
-    inp.mkdir(parents=True, exist_ok=True)
-    if probe.kind == "frames":
-        unpack_frames(upload_path, inp / "frames")
-        upload_path.unlink()
-    else:
-        os.replace(upload_path, inp / filename)
-
-
 async def _replay(st: AppState, owner: str, job_id: str) -> JobPublic:
     rec = await st.store.get(job_id)
     if rec is None or rec.owner != owner:
@@ -227,6 +150,9 @@ async def _replay(st: AppState, owner: str, job_id: str) -> JobPublic:
             ErrorCode.invalid_request,
             ErrorCode.idempotency_in_progress,
             ErrorCode.upload_too_large,
+            ErrorCode.archive_too_large,
+            ErrorCode.archive_too_many_members,
+            ErrorCode.disk_quota_exceeded,
             ErrorCode.unsupported_media_type,
             ErrorCode.not_a_video,
             ErrorCode.invalid_options,
@@ -234,6 +160,7 @@ async def _replay(st: AppState, owner: str, job_id: str) -> JobPublic:
             ErrorCode.empty_upload,
             ErrorCode.truncated_video,
             ErrorCode.video_too_long,
+            ErrorCode.frame_too_large,
             ErrorCode.prompt_outside_frame,
             ErrorCode.too_many_jobs,
         ),
@@ -256,6 +183,8 @@ async def create_job(
             response.headers["Idempotent-Replayed"] = "true"
             return await _replay(st, owner, held)
     job_dir = s.jobs_dir / job_id
+    receiving = st.uploads.setdefault(owner, set())
+    receiving.add(job_id)
     try:
         if await st.store.active_count(owner) >= s.max_active_jobs_per_key:
             raise ApiError(
@@ -263,23 +192,28 @@ async def create_job(
                 f"at most {s.max_active_jobs_per_key} queued or running jobs per API key",
                 {"limit": s.max_active_jobs_per_key},
             )
+        quota = await job_input.owner_quota(st, owner)
+        if quota.left <= 0:
+            raise quota.error()
         upload = await receive_upload(
-            request, job_dir / ".upload" / "upload.bin", s.max_upload_bytes
+            request, job_dir / ".upload" / "upload.bin", s.max_upload_bytes, quota
         )
-        opts = _parse_options(upload.fields.get("options"), st)
+        opts = job_input.parse_options(upload.fields.get("options"), st)
         if upload.path is None:  # receive_upload raised already; this narrows the type
             raise ApiError(ErrorCode.missing_video, "the request has no 'video' file part")
-        probe = await run_in_threadpool(
-            probe_upload, upload.path, s.max_input_frames, 4 * s.max_upload_bytes, upload.filename
+        limits = job_input.probe_limits(st, opts.preset, upload.size)
+        quota = quota.plus(upload.size)
+        probe = await run_in_threadpool(probe_upload, upload.path, limits, upload.filename, quota)
+        job_input.check_prompt(opts, probe.width, probe.height)
+        await run_in_threadpool(
+            job_input.place_input, job_dir, upload.path, upload.filename, probe, limits, quota
         )
-        _check_prompt(opts, probe.width, probe.height)
-        await run_in_threadpool(_place_input, job_dir, upload.path, upload.filename, probe)
         shutil.rmtree(job_dir / ".upload", ignore_errors=True)
         now = utcnow()
         rec = JobRecord(
             id=job_id,
             owner=owner,
-            stages=_stages_for(opts, st),
+            stages=job_input.stages_for(opts, st),
             options=opts,
             input=InputInfo(
                 filename=upload.filename,
@@ -305,6 +239,10 @@ async def create_job(
             await st.store.release_idempotency(owner, key_sha, job_id)
         await run_in_threadpool(shutil.rmtree, job_dir, True)
         raise
+    finally:  # from here on the job's folder counts as one of the owner's jobs
+        receiving.discard(job_id)
+        if not receiving:
+            st.uploads.pop(owner, None)
     await _enqueue(st, rec)
     st.metrics.jobs_created += 1
     response.headers["Location"] = f"/v1/jobs/{job_id}"
@@ -431,7 +369,10 @@ async def cancel_job(rec: OwnedJob, st: State, response: Response) -> JobPublic:
     response_model=JobPublic,
     summary="Run a failed or canceled job again (finished stages are not recomputed)",
     responses=error_responses(
-        ErrorCode.job_not_found, ErrorCode.job_not_retryable, ErrorCode.too_many_jobs
+        ErrorCode.job_not_found,
+        ErrorCode.job_not_retryable,
+        ErrorCode.too_many_jobs,
+        ErrorCode.disk_quota_exceeded,
     ),
 )
 async def retry_job(rec: OwnedJob, st: State) -> JobPublic:
@@ -446,6 +387,9 @@ async def retry_job(rec: OwnedJob, st: State) -> JobPublic:
             ErrorCode.too_many_jobs,
             f"at most {st.settings.max_active_jobs_per_key} queued or running jobs per API key",
         )
+    quota = await job_input.owner_quota(st, rec.owner)
+    if quota.left <= 0:  # its stages will write more
+        raise quota.error()
     now = utcnow()
     gen = rec.generation + 1
     ok = await st.store.transition(

@@ -1,4 +1,5 @@
-"""Operational endpoints: liveness, readiness (Redis ping), Prometheus metrics, workers."""
+"""Operational endpoints: liveness, readiness (Redis ping; under ``dm4d serve`` also the
+supervisor's restart counts), Prometheus metrics, workers."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from redis.exceptions import RedisError
 from api_schema import WorkerList
 from api_schema.errors import ErrorCode
 from api_schema.jobs import Health, Readiness
-from service import queueing
+from service import queueing, supervisor
 from service.auth import Owner
 from service.errors import ApiError
 from service.jobs_api import error_responses
@@ -32,7 +33,7 @@ async def healthz() -> Health:
 @router.get(
     "/readyz",
     response_model=Readiness,
-    summary="Readiness: Redis answers a ping",
+    summary="Readiness: Redis answers a ping (and, under dm4d serve, what was restarted)",
     responses={503: error_responses(ErrorCode.not_ready)[503]},
 )
 async def readyz(st: State) -> Readiness:
@@ -40,7 +41,8 @@ async def readyz(st: State) -> Readiness:
         ms = await st.store.ping_ms()
     except (RedisError, OSError) as exc:
         raise ApiError(ErrorCode.not_ready, "redis is not reachable", {"error": str(exc)}) from None
-    return Readiness(status="ready", redis_ms=ms)
+    restarts, processes = supervisor.read_summary()  # (None, None) unless under dm4d serve
+    return Readiness(status="ready", redis_ms=ms, restarts=restarts, processes=processes)
 
 
 @router.get(

@@ -1,8 +1,10 @@
 """Enqueue and cancel the RQ chain of a job (synchronous; call from a thread).
 
 One RQ job per stage, chained with ``depends_on``, JSON serializer, an explicit
-``job_timeout`` per stage and ``Retry(max, interval=[...])``. The function is named by
-its dotted path, so the service never imports the worker (or torch).
+``job_timeout`` per stage and ``Retry(max, interval=[...], enqueue_at_front=True)``: a
+retried stage (its worker died, it raised, the worker shut down) goes to the front of the
+queue, so it resumes before the stages of jobs that have not started. The function is
+named by its dotted path, so the service never imports the worker (or torch).
 """
 
 from __future__ import annotations
@@ -28,6 +30,13 @@ FAILURE_CALLBACK = "worker.tasks.on_stage_failure"
 RESULT_TTL_S = 7 * 24 * 3600
 
 
+def stage_retry(settings: ServiceSettings) -> Retry:
+    """The retry policy of every stage: retried stages go to the front of the queue."""
+    return Retry(
+        max=settings.retry_max, interval=list(settings.retry_intervals), enqueue_at_front=True
+    )
+
+
 def enqueue_chain(
     conn: redis.Redis, settings: ServiceSettings, job_id: str, stages: list[str], generation: int
 ) -> list[str]:
@@ -44,7 +53,7 @@ def enqueue_chain(
             description=f"dm4d job {job_id} stage {stage}",
             depends_on=prev,
             job_id=rq_job_id(job_id, generation, stage),
-            retry=Retry(max=settings.retry_max, interval=list(settings.retry_intervals)),
+            retry=stage_retry(settings),
             on_failure=Callback(FAILURE_CALLBACK),
         )
         ids.append(job.id)
@@ -76,6 +85,23 @@ def list_workers(conn: redis.Redis, settings: ServiceSettings) -> list[WorkerPub
             )
         )
     return sorted(out, key=lambda w: w.name)
+
+
+def forget_worker(conn: redis.Redis, name: str) -> None:
+    """Unregister a worker that died without doing so (``dm4d serve`` restarts it under a
+    new name), so ``/v1/workers`` does not list it until its key expires."""
+    w = Worker.find_by_key(Worker.redis_worker_namespace_prefix + name, connection=conn)
+    if w is not None:
+        w.register_death()
+
+
+def release_scheduler_lock(conn: redis.Redis, queue: str) -> None:
+    """Drop the RQ scheduler lock of ``queue``: a reaper killed with SIGKILL leaves it for
+    a minute, and the restarted reaper would not enqueue scheduled retries until then.
+    Only for a deployment with one reaper (``dm4d serve``), restarting it."""
+    from rq.scheduler import RQScheduler
+
+    conn.delete(RQScheduler.get_locking_key(queue))
 
 
 def _aware(t: datetime | None) -> datetime | None:

@@ -10,7 +10,7 @@ import hashlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, NamedTuple
 
 from pydantic import AliasChoices, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -69,6 +69,14 @@ def parse_api_key(entry: str) -> ApiKey:
     return key
 
 
+class InputLimits(NamedTuple):
+    """The largest input of one preset."""
+
+    frames: int
+    seconds: float
+    pixels: int  # width x height of one frame
+
+
 class ServiceSettings(BaseSettings):
     """Everything the API process reads from its environment."""
 
@@ -91,9 +99,32 @@ class ServiceSettings(BaseSettings):
         description="comma-separated 'owner:secret', 'owner:sha256:<hex>' or bare secrets",
     )
     max_upload_bytes: int = Field(default=512 * 1024 * 1024, ge=1)
+    max_unpacked_bytes: int = Field(
+        default=2 * 1024**3, ge=1, description="most bytes the frames of an archive unpack to"
+    )
+    max_unpack_ratio: float = Field(
+        default=20.0, gt=0, description="an archive unpacks to at most this multiple of its size"
+    )
+    max_archive_members: int = Field(
+        default=20_000, ge=1, description="most entries (frames or not) in an archive"
+    )
     max_frames: int = Field(default=256, ge=1, description="largest n_frames a job may ask for")
-    max_input_frames: int = Field(default=20_000, ge=1, description="longest accepted input video")
+    max_input_frames: int = Field(
+        default=20_000, ge=1, description="longest accepted input, whatever the preset"
+    )
+    # per preset (JobOptions.preset): frames, seconds and width x height of the input
+    max_input_frames_preview: int = Field(default=1800, ge=1)
+    max_input_frames_paper: int = Field(default=7200, ge=1)
+    max_input_seconds_preview: float = Field(default=120.0, gt=0)
+    max_input_seconds_paper: float = Field(default=600.0, gt=0)
+    max_input_pixels_preview: int = Field(default=1920 * 1080, ge=1)
+    max_input_pixels_paper: int = Field(default=4096 * 2160, ge=1)
     max_active_jobs_per_key: int = Field(default=4, ge=1)
+    max_disk_bytes_per_key: int = Field(
+        default=20 * 1024**3,
+        ge=1,
+        description="what the job folders of one key (every state) may hold on disk",
+    )
     matting_models: str = Field(
         default="",
         description="local matting models jobs may pick by name: 'name=/path/model.onnx,...' "
@@ -160,6 +191,18 @@ class ServiceSettings(BaseSettings):
     @property
     def jobs_dir(self) -> Path:
         return self.data_dir / "jobs"
+
+    def input_limits(self, preset: str) -> InputLimits:
+        """What an input of a ``preset`` job may be (``max_input_frames`` caps both)."""
+        paper = preset == "paper"
+        return InputLimits(
+            frames=min(
+                self.max_input_frames,
+                self.max_input_frames_paper if paper else self.max_input_frames_preview,
+            ),
+            seconds=self.max_input_seconds_paper if paper else self.max_input_seconds_preview,
+            pixels=self.max_input_pixels_paper if paper else self.max_input_pixels_preview,
+        )
 
     def stage_timeout(self, stage: str) -> int:
         return int(self.stage_timeouts.get(stage, DEFAULT_STAGE_TIMEOUTS.get(stage, 3600)))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import redis
 from fastapi import Request
@@ -20,6 +20,9 @@ class AppState:
     rq: redis.Redis  # synchronous, bytes: what RQ needs (used from threads)
     metrics: Metrics
     keyring: KeyRing
+    # job ids of the uploads this process is receiving, per owner: their folders count
+    # against the owner's disk quota before the job exists
+    uploads: dict[str, set[str]] = field(default_factory=dict)
 
 
 def app_state(request: Request) -> AppState:

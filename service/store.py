@@ -72,6 +72,10 @@ class JobStore:
     async def active_count(self, owner: str) -> int:
         return int(await self.r.scard(self.keys.owner_active(owner)))
 
+    async def owner_job_ids(self, owner: str) -> list[str]:
+        """Every job id of an owner, whatever its state."""
+        return [str(i) for i in await self.r.zrange(self.keys.owner_jobs(owner), 0, -1)]
+
     async def create(self, record: JobRecord, first_event: BaseModel) -> str:
         """Store a new queued job, index it and add its first event; returns the event id."""
         k = self.keys

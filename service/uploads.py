@@ -1,9 +1,11 @@
-"""Streaming multipart upload straight to disk, with a size limit.
+"""Streaming multipart upload straight to disk, with a size limit and the key's quota.
 
 The request body is fed chunk by chunk to python-multipart's streaming parser; the file
-part goes to ``dest`` as it arrives (hashing it on the way), small form fields are kept
-in memory up to a cap. Going over ``max_bytes`` stops reading and answers 413, so an
-oversized upload never fills the disk or memory.
+part goes to ``dest`` (a new file, mode 600, in folders made 700) as it arrives (hashing
+it on the way), small form fields are kept in memory up to a cap. Going over
+``max_bytes`` (``upload_too_large``) or over what the key's disk quota leaves
+(``disk_quota_exceeded``) stops reading and answers 413, so an oversized upload never
+fills the disk or memory.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from api_schema.errors import ErrorCode
+from service.disk import Quota, private_dir, private_file
 from service.errors import ApiError
 
 FILE_FIELDS = ("video", "file")
@@ -43,9 +46,10 @@ def safe_filename(raw: str | None) -> str:
 
 
 class _Collector:
-    def __init__(self, dest: Path, max_bytes: int) -> None:
+    def __init__(self, dest: Path, max_bytes: int, quota: Quota | None) -> None:
         self.dest = dest
         self.max_bytes = max_bytes
+        self.quota = quota
         self.upload = Upload()
         self._hash = hashlib.sha256()
         self._header_field = b""
@@ -87,9 +91,9 @@ class _Collector:
             self.upload.filename = safe_filename(
                 params.get(b"filename", b"").decode("utf-8", "replace")
             )
-            self.dest.parent.mkdir(parents=True, exist_ok=True)
+            private_dir(self.dest.parent)
             self.upload.path = self.dest
-            self._fh = self.dest.open("wb")
+            self._fh = private_file(self.dest)
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
         if self.error is not None:
@@ -101,6 +105,9 @@ class _Collector:
             self.upload.size += len(chunk)
             if self.upload.size > self.max_bytes:
                 self.error = _too_large(self.max_bytes)
+                return
+            if self.quota is not None and self.upload.size > self.quota.left:
+                self.error = self.quota.error()
                 return
             self._hash.update(chunk)
             self._fh.write(chunk)
@@ -134,9 +141,12 @@ def _too_large(limit: int) -> ApiError:
     )
 
 
-async def receive_upload(request: Request, dest: Path, max_bytes: int) -> Upload:
+async def receive_upload(
+    request: Request, dest: Path, max_bytes: int, quota: Quota | None = None
+) -> Upload:
     """Parse a multipart/form-data body; the file part (``video`` or ``file``) goes to
-    ``dest``. Raises ApiError (415/413/400/422) without reading further on a violation."""
+    ``dest``. Raises ApiError (415/413/400/422) without reading further on a violation;
+    the caller removes what was written."""
     ctype, params = parse_options_header(request.headers.get("content-type", ""))
     if ctype != b"multipart/form-data" or b"boundary" not in params:
         raise ApiError(
@@ -144,9 +154,12 @@ async def receive_upload(request: Request, dest: Path, max_bytes: int) -> Upload
             "send multipart/form-data with a 'video' file part and an 'options' JSON field",
         )
     length = request.headers.get("content-length")
-    if length and length.isdigit() and int(length) > max_bytes + 2 * MAX_FIELD_BYTES:
-        raise _too_large(max_bytes)
-    collector = _Collector(dest, max_bytes)
+    if length and length.isdigit():
+        if int(length) > max_bytes + 2 * MAX_FIELD_BYTES:
+            raise _too_large(max_bytes)
+        if quota is not None and int(length) > quota.left + 2 * MAX_FIELD_BYTES:
+            raise quota.error()
+    collector = _Collector(dest, max_bytes, quota)
     callbacks = {
         "on_part_begin": collector.on_part_begin,
         "on_part_data": collector.on_part_data,

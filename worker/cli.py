@@ -49,10 +49,11 @@ def _main(args: argparse.Namespace) -> int:
         return 0
     import redis
 
-    from worker.rq_glue import make_worker
+    from worker.rq_glue import make_worker, wait_for_redis
     from worker.tasks import record_killed_horse
 
     conn = redis.Redis.from_url(settings.redis_url)
+    wait_for_redis(conn, settings.redis_retry_max_s)
     worker = make_worker(settings, conn, name=args.name, on_horse_killed=record_killed_horse)
     log.info(
         "worker %s on queue %s (runner: %s)", worker.name, settings.queue, settings.stage_runner

@@ -49,6 +49,11 @@ class WorkerSettings(BaseSettings):
         default=0.25, ge=0.0, description="min seconds between cancel-flag reads"
     )
     reaper_interval_s: float = Field(default=2.0, gt=0.0)
+    redis_retry_max_s: float = Field(
+        default=5.0,
+        gt=0.0,
+        description="a worker that lost Redis retries with exponential backoff up to this",
+    )
     cancel_grace_s: float = Field(
         default=20.0, gt=0.0, description="the reaper kills a stage that ignores a cancel this long"
     )

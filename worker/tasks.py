@@ -46,7 +46,8 @@ from worker.store import WorkerStore, store_for
 
 log = logging.getLogger(__name__)
 
-REQUEUE = Retry(max=1000)  # shutdown requeues are not failures; RQ counts them apart
+# shutdown requeues are not failures (RQ counts them apart); front of the queue, as retries
+REQUEUE = Retry(max=1000, enqueue_at_front=True)
 
 
 class StopCheck:
@@ -252,6 +253,21 @@ def record_killed_horse(job: Job, ret_val: Any) -> None:
     handle_failure(store_for(settings), settings, job, rq_glue.WorkHorseKilled, exc, None)
 
 
+def front_of_queue(job: Job) -> None:
+    """Make RQ put the retry of ``job`` at the front of its queue.
+
+    RQ runs this failure callback just before it retries the job, on the same object,
+    and saves the job as it requeues or schedules it. ``Retry(enqueue_at_front=True)``
+    (``service.queueing.stage_retry``) covers an immediate requeue and a scheduled retry
+    of a stage that raised or whose horse died; a scheduled retry of an *abandoned* stage
+    (its worker died; the reaper's registry cleanup) has no ``ended_at``, which RQ's
+    scheduler reads as "never ran" and would enqueue at the back, so ``enqueue_at_front``
+    is set too. Setting both also covers chains enqueued before the service asked for it.
+    """
+    job.enqueue_at_front_on_retry = True
+    job.enqueue_at_front = True
+
+
 def handle_failure(
     store: WorkerStore,
     settings: WorkerSettings,
@@ -260,12 +276,14 @@ def handle_failure(
     exc_value: Any,
     tb: Any,
 ) -> None:
+    will_retry = bool(job.retries_left and job.retries_left > 0)
+    if will_retry:
+        front_of_queue(job)
     job_id, stage = str(job.args[0]), str(job.args[1])
     rec = store.get(job_id)
     if rec is None or rec.state.terminal:
         return
     code, reason = _failure_code(exc_type)
-    will_retry = bool(job.retries_left and job.retries_left > 0)
     text = "".join(traceback.format_exception_only(exc_value)).strip() if exc_value else reason
     if will_retry:
         store.emit(

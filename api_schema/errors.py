@@ -46,6 +46,7 @@ class ErrorCode(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
     job_active = "job_active"
     idempotency_in_progress = "idempotency_in_progress"
     too_many_jobs = "too_many_jobs"
+    too_many_auth_failures = "too_many_auth_failures"
     range_not_satisfiable = "range_not_satisfiable"
     # server side
     internal_error = "internal_error"
@@ -86,6 +87,7 @@ ERROR_STATUS: dict[ErrorCode, int] = {
     ErrorCode.frame_too_large: 422,
     ErrorCode.prompt_outside_frame: 422,
     ErrorCode.too_many_jobs: 429,
+    ErrorCode.too_many_auth_failures: 429,
     ErrorCode.internal_error: 500,
     ErrorCode.not_ready: 503,
 }

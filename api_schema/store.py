@@ -17,6 +17,8 @@ Keys (``p`` = prefix, default ``dm4d``)::
     p:idem:<owner>:<sha>    string  Idempotency-Key -> job id (the record keeps the sha, so
                                     deleting the job releases the key)
     p:lease:<id>            string  token of the process executing a stage (SET NX PX)
+    p:authfail:<address>    string  failed authentications of one client address in the
+                                    current window (INCR, EXPIRE on the first)
 
 A terminal transition records its event id in ``terminal_event_id``; event readers close
 after delivering that event (a retried job clears it and carries on in the same stream).
@@ -93,6 +95,9 @@ class Keys:
 
     def lease(self, job_id: str) -> str:
         return f"{self.prefix}:lease:{job_id}"
+
+    def auth_failures(self, address: str) -> str:
+        return f"{self.prefix}:authfail:{address}"
 
     def transition_keys(self, job_id: str, owner: str) -> list[str]:
         """KEYS of ``TRANSITION_LUA`` in order."""
@@ -300,6 +305,19 @@ else
   if holder == ARGV[1] then redis.call('DEL', KEYS[1]) return 1 end
   return 0
 end
+"""
+
+# Failed authentications of one client address: count one and start the window on the
+# first (a counter left without a TTL gets one too). KEYS: counter. ARGV: window seconds.
+# Returns {count, seconds until the window ends}.
+AUTH_FAIL_LUA = """
+local n = redis.call('INCR', KEYS[1])
+local ttl = redis.call('TTL', KEYS[1])
+if n == 1 or ttl < 0 then
+  redis.call('EXPIRE', KEYS[1], ARGV[1])
+  ttl = tonumber(ARGV[1])
+end
+return {n, ttl}
 """
 
 

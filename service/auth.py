@@ -4,18 +4,31 @@ job belongs to the owner of the key that created it.
 
 Browsers cannot set headers on ``WebSocket``/``EventSource``, so those two endpoints also
 accept ``?access_token=`` (documented in docs/service.md).
+
+Failed authentications (missing or unknown key) are counted per client address in Redis
+(``Keys.auth_failures``, shared by every API process); past ``DM4D_AUTH_FAIL_LIMIT`` within
+``DM4D_AUTH_FAIL_WINDOW_S`` they are answered 429 ``too_many_auth_failures`` with
+``Retry-After`` instead of 401. A request with a valid key is never counted or refused.
 """
 
 from __future__ import annotations
 
-from typing import Annotated
+import logging
+from typing import TYPE_CHECKING, Annotated
 
 from fastapi import Depends, Request, WebSocket
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from redis.exceptions import RedisError
+from starlette.requests import HTTPConnection
 
 from api_schema.errors import ErrorCode
 from service.errors import ApiError
 from service.settings import ApiKey, hash_key
+
+if TYPE_CHECKING:
+    from service.state import AppState
+
+log = logging.getLogger(__name__)
 
 bearer_scheme = HTTPBearer(
     auto_error=False, description="an API key: 'Authorization: Bearer <key>'"
@@ -46,6 +59,29 @@ def _unauthorized() -> ApiError:
     )
 
 
+async def auth_failure(conn: HTTPConnection) -> ApiError:
+    """Count a failed authentication of the client's address; the error to answer with:
+    ``unauthorized``, or ``too_many_auth_failures`` once the address is over the limit."""
+    st: AppState = conn.app.state.dm4d
+    limit, window = st.settings.auth_fail_limit, st.settings.auth_fail_window_s
+    if not limit:
+        return _unauthorized()
+    address = conn.client.host if conn.client else "unknown"
+    try:
+        failures, retry_after = await st.store.count_auth_failure(address, window)
+    except RedisError as exc:  # the key check needs no Redis: answer 401 as without a limit
+        log.warning("cannot count a failed authentication: %s", exc)
+        return _unauthorized()
+    if failures <= limit:
+        return _unauthorized()
+    return ApiError(
+        ErrorCode.too_many_auth_failures,
+        f"too many failed authentications from this address; retry in {retry_after} s",
+        {"limit": limit, "window_s": window, "retry_after_s": retry_after},
+        headers={"Retry-After": str(retry_after)},
+    )
+
+
 async def require_owner(
     request: Request,
     creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
@@ -53,7 +89,7 @@ async def require_owner(
     ring: KeyRing = request.app.state.keyring
     owner = ring.owner_of(creds.credentials if creds else None)
     if owner is None:
-        raise _unauthorized()
+        raise await auth_failure(request)
     return owner
 
 
@@ -66,7 +102,7 @@ async def require_owner_or_token(
     ring: KeyRing = request.app.state.keyring
     owner = ring.owner_of(creds.credentials if creds else access_token)
     if owner is None:
-        raise _unauthorized()
+        raise await auth_failure(request)
     return owner
 
 

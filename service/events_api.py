@@ -28,7 +28,7 @@ from api_schema.store import (
     is_stream_id,
     stream_id_after,
 )
-from service.auth import OwnerOrToken, websocket_owner
+from service.auth import OwnerOrToken, auth_failure, websocket_owner
 from service.errors import ApiError
 from service.jobs_api import error_responses
 from service.state import AppState, app_state
@@ -52,6 +52,7 @@ InRange = AfterValidator(_in_redis_range)
 WS_BAD_REQUEST = 4400
 WS_UNAUTHORIZED = 4401
 WS_NOT_FOUND = 4404
+WS_TOO_MANY_AUTH_FAILURES = 4429
 
 
 async def follow(st: AppState, job_id: str, after: str) -> AsyncIterator[Event | None]:
@@ -96,12 +97,15 @@ async def _owned(st: AppState, job_id: str, owner: str) -> None:
 @router.websocket("/{job_id}/events")
 async def events_ws(ws: WebSocket, job_id: str, after: str = "0-0") -> None:
     """Each message is one Event as JSON. Closes with 1000 after the terminal status event;
-    4401 (bad key), 4404 (unknown job) or 4400 (bad ``after``) on errors."""
+    4401 (bad key), 4429 (too many failed authentications from this address), 4404
+    (unknown job) or 4400 (bad ``after``) on errors."""
     st: AppState = ws.app.state.dm4d
     await ws.accept()
     owner = websocket_owner(ws)
     if owner is None:
-        await ws.close(WS_UNAUTHORIZED, "missing or invalid API key")
+        err = await auth_failure(ws)
+        limited = err.code is ErrorCode.too_many_auth_failures
+        await ws.close(WS_TOO_MANY_AUTH_FAILURES if limited else WS_UNAUTHORIZED, err.message)
         return
     try:
         await _owned(st, job_id, owner)

@@ -41,7 +41,7 @@ MAX_LIST_SCAN = 2000  # records examined per list request when filtering by stat
 def error_responses(*codes: ErrorCode) -> dict[int | str, dict[str, object]]:
     """OpenAPI ``responses`` entries for the listed error codes (grouped by status)."""
     out: dict[int | str, dict[str, object]] = {}
-    for code in (ErrorCode.unauthorized, *codes):
+    for code in (ErrorCode.unauthorized, ErrorCode.too_many_auth_failures, *codes):
         status = ERROR_STATUS[code]
         entry = out.setdefault(status, {"model": ErrorBody, "description": ""})
         desc = str(entry["description"])

@@ -125,6 +125,13 @@ class ServiceSettings(BaseSettings):
         ge=1,
         description="what the job folders of one key (every state) may hold on disk",
     )
+    auth_fail_limit: int = Field(
+        default=20,
+        ge=0,
+        description="failed authentications one client address may make per window before "
+        "it gets 429 (0: no limit)",
+    )
+    auth_fail_window_s: int = Field(default=60, ge=1, le=86400)
     matting_models: str = Field(
         default="",
         description="local matting models jobs may pick by name: 'name=/path/model.onnx,...' "

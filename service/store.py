@@ -17,6 +17,7 @@ from pydantic import BaseModel
 
 from api_schema import ArtifactPublic, Event, JobState
 from api_schema.store import (
+    AUTH_FAIL_LUA,
     EVENTS_MAXLEN,
     STREAM_ID_MAX,
     TRANSITION_LUA,
@@ -41,6 +42,7 @@ class JobStore:
         self.rb = rb
         self.keys = keys
         self._transition = r.register_script(TRANSITION_LUA)
+        self._auth_fail = r.register_script(AUTH_FAIL_LUA)
 
     # -- records -----------------------------------------------------------------------
     async def get(self, job_id: str) -> JobRecord | None:
@@ -68,6 +70,12 @@ class JobStore:
         key = self.keys.idempotency(owner, key_sha)
         if await self.r.get(key) == job_id:
             await self.r.delete(key)
+
+    async def count_auth_failure(self, address: str, window_s: int) -> tuple[int, int]:
+        """Count one failed authentication of ``address``: (failures in the current
+        window, seconds until it ends)."""
+        n, ttl = await self._auth_fail(keys=[self.keys.auth_failures(address)], args=[window_s])
+        return int(n), max(1, int(ttl))
 
     async def active_count(self, owner: str) -> int:
         return int(await self.r.scard(self.keys.owner_active(owner)))

@@ -18,7 +18,7 @@ from typing import IO
 
 from fastapi import Request
 from python_multipart.exceptions import FormParserError
-from python_multipart.multipart import MultipartParser, parse_options_header
+from python_multipart.multipart import MultipartParser, MultipartState, parse_options_header
 
 from api_schema.errors import ErrorCode
 from service.disk import Quota, private_dir, private_file
@@ -176,6 +176,13 @@ async def receive_upload(
             if collector.error is not None:
                 raise collector.error
         parser.finalize()
+        # python-multipart's finalize() does not check that the body ended (its TODO): a
+        # body cut off before the closing boundary would pass as a complete upload.
+        if parser.state != MultipartState.END:
+            raise ApiError(
+                ErrorCode.invalid_request,
+                "malformed multipart body: it ends before the closing boundary",
+            )
     except FormParserError as exc:
         raise ApiError(ErrorCode.invalid_request, f"malformed multipart body: {exc}") from None
     finally:

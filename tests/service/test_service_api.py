@@ -526,3 +526,73 @@ def test_probe_errors_carry_no_server_paths(stack: Stack, videos: dict[str, Path
             assert "upload.bin" not in r.text, body
         body = assert_error(post(c, videos["text"], name="my clip.mp4"), 415, "not_a_video")
         assert "my_clip.mp4" in body["detail"]["reason"], body
+
+
+def test_failed_authentications_are_limited_per_client_address(
+    redis_url: str, tmp_path: Path
+) -> None:
+    # uvicorn trusts X-Forwarded-For from 127.0.0.1 (its default FORWARDED_ALLOW_IPS), so
+    # the header stands in for clients behind a local proxy.
+    stack = Stack(redis_url, tmp_path / "data", auth_fail_limit=3, auth_fail_window_s=30)
+    here, there = {"X-Forwarded-For": "203.0.113.7"}, {"X-Forwarded-For": "198.51.100.9"}
+    try:
+        with stack.client("not-a-key") as bad, stack.client(None) as anon, stack.client() as c:
+            assert_error(bad.get("/v1/jobs", headers=here), 401, "unauthorized")
+            assert_error(anon.get("/v1/workers", headers=here), 401, "unauthorized")
+            assert_error(bad.get("/v1/jobs/x/events/history", headers=here), 401, "unauthorized")
+            for client in (bad, anon):
+                r = client.get("/v1/jobs", headers=here)
+                body = assert_error(r, 429, "too_many_auth_failures")
+                assert 1 <= int(r.headers["retry-after"]) <= 30
+                assert body["detail"]["limit"] == 3 and body["detail"]["window_s"] == 30
+            # a valid key from the same address is never limited, nor counted
+            for _ in range(5):
+                assert c.get("/v1/jobs", headers=here).status_code == 200
+            assert bad.get("/healthz", headers=here).status_code == 200  # needs no key
+            # another address has its own count
+            assert_error(bad.get("/v1/jobs", headers=there), 401, "unauthorized")
+        r = redis.Redis.from_url(redis_url, decode_responses=True)
+        assert int(r.get(Keys().auth_failures("203.0.113.7")) or 0) == 5
+        assert 0 < r.ttl(Keys().auth_failures("203.0.113.7")) <= 30
+        assert int(r.get(Keys().auth_failures("198.51.100.9")) or 0) == 1
+        r.close()
+        ws_url = stack.api.url.replace("http", "ws") + "/v1/jobs/x/events"
+        with connect(ws_url, additional_headers=here) as ws, pytest.raises(ConnectionClosedError):
+            ws.recv(5)
+        assert ws.close_code == 4429
+    finally:
+        stack.close()
+
+
+def test_failed_authentication_limit_off(redis_url: str, tmp_path: Path) -> None:
+    stack = Stack(redis_url, tmp_path / "data", auth_fail_limit=0)
+    try:
+        with stack.client("not-a-key") as bad:
+            for _ in range(5):
+                assert_error(bad.get("/v1/jobs"), 401, "unauthorized")
+        r = redis.Redis.from_url(redis_url)
+        assert not r.keys(Keys().auth_failures("*"))
+        r.close()
+    finally:
+        stack.close()
+
+
+def test_a_multipart_body_without_its_closing_boundary_is_refused(
+    stack: Stack, videos: dict[str, Path]
+) -> None:
+    boundary = "dm4d-test-boundary"
+    body = (
+        f"--{boundary}\r\nContent-Disposition: form-data; name=options\r\n\r\n{{}}\r\n"
+        f"--{boundary}\r\nContent-Disposition: form-data; name=video; filename=clip.mp4\r\n"
+        "Content-Type: video/mp4\r\n\r\n"
+    ).encode() + videos["good"].read_bytes()
+    headers = {"Content-Type": f"multipart/form-data; boundary={boundary}"}
+    with stack.client() as c:
+        for cut in (body, body + b"\r\n", body + f"\r\n--{boundary}".encode()):
+            r = c.post("/v1/jobs", content=cut, headers=headers)
+            assert_error(r, 400, "invalid_request")
+            assert "closing boundary" in r.json()["message"]
+        assert c.get("/v1/jobs").json()["items"] == []
+        whole = body + f"\r\n--{boundary}--\r\n".encode()
+        assert c.post("/v1/jobs", content=whole, headers=headers).status_code == 201
+    assert len(list((stack.data_dir / "jobs").iterdir())) == 1  # the refused left nothing

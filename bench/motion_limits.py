@@ -4,7 +4,10 @@ Runs on the job folders ``bench/dynamic.py --workdir W`` leaves (``W/job_<scene>
 static stages, the tracks and a default dynamic result; ``W/data_<scene>`` the synthetic
 truth) and prints, per scene (docs/tracks.md §6):
 
-- ``result``: the motion fidelity of the job's dynamic result (as bench/dynamic.py scores it);
+- ``result``: the motion fidelity of the job's dynamic result (as bench/dynamic.py scores it:
+  a mean over the result's vertices) and ``area``: the same over 6000 points spread evenly
+  over the result's surface (a mesh whose vertices crowd one part weighs that part more in
+  ``result``; ``area`` does not depend on where the mesh puts its vertices);
 - ``ceiling``: the fidelity of the **truth's own motion field** applied to the job's rest
   (refined) mesh — the best any learned motion can score with this rest mesh, since the
   metric ties each result vertex to its closest true surface point;
@@ -58,6 +61,30 @@ def ceiling(scene: str, job: Path, data: Path, scene_seed: int) -> float:
         moved.append(np.einsum("mij,mj->mi", R.numpy().astype(np.float64), rest) + t.numpy())
     gt = truth.verts[np.asarray(rec.frame_indices)]
     return motion_fidelity(np.stack(moved), gt, truth.faces).fidelity
+
+
+def area_weighted(job: Path, data: Path, n: int = 6000) -> float:
+    """Motion fidelity over ``n`` points spread by area over the result's frame-0 surface
+    (seeded), each carried by the result's per-frame vertices (its face and barycentrics)."""
+    from pipeline.stages import dynamic
+    from pipeline.stages.artifacts import load_preprocess
+    from pipeline.stages.dynamic_eval import GroundTruth, motion_fidelity
+
+    res = dynamic.load(job / "dynamic")
+    rec = load_preprocess(job / "preprocess").record
+    truth = GroundTruth.load(data)
+    wm = truth.world_map(rec)
+    src = np.stack([wm.to_source(v) for v in res.verts])
+    f = res.rest_mesh.faces.numpy()
+    v0 = src[0]
+    area = np.linalg.norm(np.cross(v0[f[:, 1]] - v0[f[:, 0]], v0[f[:, 2]] - v0[f[:, 0]]), axis=1)
+    rng = np.random.default_rng(0)
+    face = rng.choice(len(f), n, p=area / area.sum())
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], 1)
+    pts = (src[:, f[face]] * bary[None, :, :, None]).sum(2)
+    gt = truth.verts[np.asarray(rec.frame_indices)]
+    return motion_fidelity(pts, gt, truth.faces).fidelity
 
 
 def _visible(verts: np.ndarray, faces: np.ndarray, cam) -> np.ndarray:
@@ -161,7 +188,8 @@ def main() -> int:
     ap.add_argument("--json", type=Path, help="write the rows here")
     args = ap.parse_args()
     rows = []
-    head = f"{'scene':9} {'result':>7} {'ceiling':>7} {'seen0&t':>8} {'new@t':>6} {'hidden@t':>8}"
+    head = f"{'scene':9} {'result':>7} {'area':>6} {'ceiling':>7} {'seen0&t':>8} {'new@t':>6}"
+    head += f" {'hidden@t':>8}"
     print(head + f" {'trk clip':>8} {'fast@end':>8}" + (" oracle" if args.oracle_tracks else ""))
     for scene in [s.strip() for s in args.scenes.split(",") if s.strip()]:
         job, data = args.workdir / f"job_{scene}", args.workdir / f"data_{scene}"
@@ -169,12 +197,14 @@ def main() -> int:
             print(f"{scene}: no dynamic result in {job} (run bench/dynamic.py first)")
             continue
         row: dict = {"scene": scene, "result": float(_score(job, data)["motion_fidelity"])}
+        row["area"] = area_weighted(job, data)
         row["ceiling"] = ceiling(scene, job, data, args.scene_seed)
         row |= observability(data)
         errs, tr, xy_true = track_errors(job, data)
         row |= errs
         line = (
-            f"{scene:9} {row['result']:7.3f} {row['ceiling']:7.3f} {row['seen0&t']:8.2f} "
+            f"{scene:9} {row['result']:7.3f} {row['area']:6.3f} {row['ceiling']:7.3f} "
+            f"{row['seen0&t']:8.2f} "
             f"{row['new@t']:6.2f} {row['hidden@t']:8.2f} {row['track_clip_px']:8.2f} "
             f"{row['track_fast_end_px']:8.1f}"
         )

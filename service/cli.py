@@ -119,6 +119,7 @@ def _wait_ready(url: str, timeout_s: float, procs: list[Any]) -> bool:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    from service.disk import private_dir
     from service.embedded import RedisServer, spawn
     from service.supervisor import (
         STATUS_ENV,
@@ -140,9 +141,8 @@ def _serve(args: argparse.Namespace) -> int:
 
         args.port = free_port()
     data_dir = Path(args.data_dir).resolve()
-    data_dir.mkdir(parents=True, exist_ok=True)
-    logs = data_dir / "logs"
-    logs.mkdir(exist_ok=True)
+    private_dir(data_dir)
+    logs = private_dir(data_dir / "logs")
     env = dict(os.environ)
     env["DM4D_DATA_DIR"] = str(data_dir)
     key = None
@@ -279,7 +279,9 @@ class _ServeLog:
     """The supervisor's messages: on stderr and appended to ``<logs>/serve.log``."""
 
     def __init__(self, path: Path) -> None:
-        self.file = path.open("a", encoding="utf-8")
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+        os.fchmod(fd, 0o600)
+        self.file = os.fdopen(fd, "a", encoding="utf-8")
 
     def __call__(self, text: str) -> None:
         _err(f"dm4d serve: {text}")

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from api_schema.procs import load_prctl, set_parent_death_signal
+from service.disk import private_dir
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +47,7 @@ def free_port() -> int:
 
 def _child_setup() -> None:  # runs in the child between fork and exec
     os.setsid()
+    os.umask(0o077)  # what the children write (Redis's AOF, job files) is owner-only
     set_parent_death_signal(signal.SIGTERM)  # best effort: not on every platform
 
 
@@ -54,7 +56,11 @@ def spawn(
 ) -> subprocess.Popen[bytes]:
     """A child in its own session that gets SIGTERM when this process dies."""
     load_prctl()  # resolved here, so the child (between fork and exec) only calls it
-    out = log_path.open("ab") if log_path else None
+    out = None
+    if log_path:  # owner-only: a log can hold what a request carried
+        fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+        os.fchmod(fd, 0o600)
+        out = os.fdopen(fd, "ab")
     try:
         return subprocess.Popen(
             list(argv),
@@ -145,7 +151,7 @@ class RedisServer:
     def start(self, timeout_s: float = 15.0) -> RedisServer:
         import redis
 
-        self.directory.mkdir(parents=True, exist_ok=True)
+        private_dir(self.directory)
         if not self._use_socket and not self.port:  # sun_path is ~107 bytes: use TCP
             self.port = free_port()
         self.proc = spawn(self.argv())

@@ -140,6 +140,19 @@ def test_serve_submit_and_stop_without_orphans(tmp_path: Path, videos: dict[str,
     assert not [k for k in kids if alive(k)], "processes outlived dm4d serve"
     aof = list((data / "redis").glob("appendonly*"))
     assert aof, "redis ran without AOF persistence"
+    # owner-only: the data folder, the logs (a log line can carry a request) and Redis's data
+    import stat
+
+    def mode(p: Path) -> int:
+        return stat.S_IMODE(p.stat().st_mode)
+
+    for folder in (data, data / "logs", data / "redis", *[p for p in aof if p.is_dir()]):
+        assert mode(folder) == 0o700, (folder.name, oct(mode(folder)))
+    files = [*(data / "logs").glob("*.log"), *(data / "redis").rglob("appendonly*")]
+    files = [p for p in files if p.is_file()]
+    assert len(files) >= 4 and all(mode(p) == 0o600 for p in files), [
+        (p.name, oct(mode(p))) for p in files
+    ]
 
     # SIGKILL serve: its children get SIGTERM from the kernel (parent-death signal) and go
     proc2, key2 = serve(data, port)

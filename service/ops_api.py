@@ -40,7 +40,11 @@ async def readyz(st: State) -> Readiness:
     try:
         ms = await st.store.ping_ms()
     except (RedisError, OSError) as exc:
-        raise ApiError(ErrorCode.not_ready, "redis is not reachable", {"error": str(exc)}) from None
+        # the error's text can name the socket path or host: logged, never answered
+        log.warning("readyz: redis is not reachable: %s", exc)
+        raise ApiError(
+            ErrorCode.not_ready, "redis is not reachable", {"error": type(exc).__name__}
+        ) from None
     restarts, processes = supervisor.read_summary()  # (None, None) unless under dm4d serve
     return Readiness(status="ready", redis_ms=ms, restarts=restarts, processes=processes)
 

@@ -67,6 +67,20 @@ def test_health_ready_metrics_workers(stack: Stack) -> None:
         assert c.get("/v1/workers").json() == {"items": []}
 
 
+def test_readyz_without_redis_names_no_server_path(tmp_path: Path) -> None:
+    """Redis down: 503 not_ready, and the body does not carry the socket's path (which
+    redis-py's error text names)."""
+    secret = tmp_path / "private-dir-name"
+    stack = Stack(f"unix://{secret}/redis.sock", tmp_path / "data")
+    try:
+        with stack.client(None) as c:
+            r = c.get("/readyz")
+        assert_error(r, 503, "not_ready")
+        assert "private-dir-name" not in r.text and str(tmp_path) not in r.text
+    finally:
+        stack.close()
+
+
 def test_auth_required_and_keys_checked(stack: Stack, videos: dict[str, Path]) -> None:
     with stack.client(None) as c:
         r = assert_error(c.get("/v1/jobs"), 401, "unauthorized")

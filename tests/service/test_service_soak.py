@@ -18,8 +18,8 @@ first's — and together the blocks must cover every step of the stage.
 Resume latency: with 10 jobs queued behind the 2 running ones, the work-horse of a running
 ``dynamic`` stage is SIGKILLed; the latency is the time from the kill to that stage's next
 ``stage_started`` event (the retry running again, resumed from its checkpoint). The dead
-horse's execution lease has to lapse first, so ``DM4D_LEASE_TTL_S`` is lowered to 4 s here
-(default 8 s).
+horse's execution lease has to lapse first: with the default ``DM4D_LEASE_TTL_S`` (8 s)
+measured 7.45 s; 3.4 s with it at 4 s.
 """
 
 from __future__ import annotations
@@ -92,7 +92,6 @@ class Serve:
             DM4D_STAGE_RUNNER=STUB,
             DM4D_RETRY_INTERVALS="1",
             DM4D_RETRY_MAX="6",  # several kills may hit one stage
-            DM4D_LEASE_TTL_S="4",
             DM4D_REDIS_RETRY_MAX_S="1",
             DM4D_RESTART_BACKOFF_S="0.2",
             DM4D_RESTART_LIMIT="20",

@@ -365,7 +365,7 @@ def _probe_zip(path: Path, limits: ProbeLimits, filename: str, quota: Quota | No
             members = _frame_members(zf)
             if not members:
                 raise ApiError(
-                    ErrorCode.not_a_video, "the archive contains no frame images (png/jpg/webp)"
+                    ErrorCode.not_a_video, "the archive contains no frame images (png/jpg/webp/bmp)"
                 )
             _check_frames(len(members), limits)
             unpacked = sum(m.file_size for m in members)

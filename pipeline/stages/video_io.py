@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 
 VIDEO_EXTS = (".mp4", ".mov", ".webm", ".avi", ".mkv", ".m4v")
 GIF_EXTS = (".gif",)
-IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".webp", ".bmp")  # what the API accepts in archives
 ALPHA_PIX_FMTS = ("rgba", "bgra", "argb", "abgr", "yuva", "gbrap", "ya8", "ya16", "pal8")
 
 

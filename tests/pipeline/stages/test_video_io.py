@@ -111,6 +111,18 @@ def test_folder_of_rgba_pngs_and_jpgs(tmp_path, si):
     _close(out.frames[0], imgs[0], 6.0)
 
 
+def test_folder_and_zip_of_bmp_and_webp_frames(tmp_path, clip, si):
+    """The frame formats the API accepts in an archive (png, jpg, webp, bmp) all decode."""
+    imgs, _ = clip
+    for ext in (".bmp", ".webp"):
+        folder = si.write_pngs(tmp_path / ext[1:], imgs[:4], ext)
+        assert sorted(p.suffix for p in folder.iterdir()) == [ext] * 4
+        for src in (folder, si.write_zip(tmp_path / f"{ext[1:]}.zip", folder)):
+            out = read_frames(src, 4)
+            assert out.n_source_frames == 4 and not out.has_alpha
+            _close(out.frames[2], imgs[out.indices[2]], 0.5 if ext == ".bmp" else 8.0)
+
+
 def _bad_input(d, kind):
     match kind:
         case "txt":

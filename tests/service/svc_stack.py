@@ -168,3 +168,150 @@ class Stack:
                     os.killpg(p.pid, signal.SIGKILL)
                 p.wait(5)
         self.api.stop()
+
+
+# -- `dm4d serve` as a real process (the supervisor, embedded and soak tests) --------------
+def _proc_stat(pid: int) -> list[str]:
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+
+
+def alive(pid: int) -> bool:
+    """Running (not a zombie waiting for a reaper that may not exist in a container)."""
+    try:
+        return _proc_stat(pid)[0] not in ("Z", "X")
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+def _parents() -> dict[int, int]:
+    out: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                out[int(d.name)] = int(_proc_stat(int(d.name))[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    return out
+
+
+def children(pid: int) -> list[int]:
+    """The live direct children of ``pid`` (from /proc)."""
+    return [c for c, p in _parents().items() if p == pid and alive(c)]
+
+
+def descendants(pid: int) -> set[int]:
+    """Every process whose parent chain leads to ``pid`` (from /proc)."""
+    parents = _parents()
+    out: set[int] = set()
+    frontier = {pid}
+    while frontier:
+        frontier = {c for c, p in parents.items() if p in frontier} - out
+        out |= frontier
+    return out
+
+
+def post_video(c: httpx.Client, video: Path, **options: object) -> httpx.Response:
+    """``POST /v1/jobs`` with ``video`` and the JSON ``options``."""
+    import json
+
+    return c.post(
+        "/v1/jobs",
+        files={"video": (video.name, video.read_bytes(), "video/mp4")},
+        data={"options": json.dumps(options)},
+    )
+
+
+# the fast settings every `dm4d serve` of the tests runs with (stub stages, short beats)
+SERVE_ENV = {
+    "DM4D_STUB_STEP_S": "0.02",
+    "DM4D_HEARTBEAT_S": "1",
+    "DM4D_HEARTBEAT_GRACE_S": "3",
+    "DM4D_REAPER_INTERVAL_S": "0.5",
+    "DM4D_EVENTS_BLOCK_MS": "300",
+    "DM4D_STAGE_RUNNER": STUB,
+}
+
+
+class ServeProcess:
+    """A running ``dm4d serve`` (its own Redis) with the stub stages and ``SERVE_ENV``
+    plus ``env``; its output goes to ``<data>/../serve.out``."""
+
+    def __init__(self, data: Path, *, workers: int = 1, **env: str) -> None:
+        import json
+
+        self._json = json
+        self.data = data
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        full = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "DM4D_API_KEYS")}
+        full.update(SERVE_ENV)
+        full.update(env)
+        data.mkdir(parents=True, exist_ok=True)
+        self.out_path = data.parent / "serve.out"
+        self.out = self.out_path.open("w+")
+        argv = [*DM4D, "serve", "--port", str(self.port), "--data-dir", str(data)]
+        self.proc = subprocess.Popen(
+            [*argv, "--workers", str(workers)],
+            env=full,
+            stdout=self.out,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        self.key = ""
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and self.proc.poll() is None:
+            text = self.output()
+            if "press Ctrl-C" in text:
+                self.key = text.split("API key (development mode): ", 1)[1].split()[0]
+                break
+            time.sleep(0.1)
+        assert self.key, self.output()
+
+    def output(self) -> str:
+        return self.out_path.read_text(errors="replace")
+
+    def status(self) -> dict:
+        from service.supervisor import STATUS_FILE
+
+        return dict(self._json.loads((self.data / STATUS_FILE).read_text()))
+
+    def pids(self) -> dict[str, int]:
+        return {n: p["pid"] for n, p in self.status()["processes"].items()}
+
+    def wait_restarted(self, name: str, old_pid: int | None, timeout: float = 30.0) -> int:
+        """The new pid of child ``name`` once the supervisor reports it running again."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            p = self.status()["processes"][name]
+            if p["state"] == "running" and p["pid"] not in (None, old_pid) and alive(p["pid"]):
+                return int(p["pid"])
+            time.sleep(0.05)
+        raise AssertionError(f"{name} was not restarted\n{self.output()}\n{self.logs()}")
+
+    def client(self, timeout: float = 30) -> httpx.Client:
+        return httpx.Client(
+            base_url=self.url, headers={"Authorization": f"Bearer {self.key}"}, timeout=timeout
+        )
+
+    def logs(self) -> str:
+        return "\n".join(
+            f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
+            for p in sorted((self.data / "logs").glob("*.log"))
+        )
+
+    def create(self, video: Path, **options: object) -> str:
+        with self.client() as c:
+            r = post_video(c, video, **options)
+        assert r.status_code == 201, r.text
+        return str(r.json()["id"])
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        try:
+            return self.proc.wait(90)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait(10)
+        finally:
+            self.out.close()

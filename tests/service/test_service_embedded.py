@@ -10,49 +10,16 @@ import time
 from pathlib import Path
 
 import pytest
-from svc_stack import DM4D, STUB
+from svc_stack import DM4D, SERVE_ENV, alive, descendants
 
 from service.embedded import RedisServer, find_redis_server, free_port
 
 pytestmark = pytest.mark.redis
 
 
-def descendants(pid: int) -> set[int]:
-    """Every process whose parent chain leads to ``pid`` (from /proc)."""
-    parents: dict[int, int] = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-                parents[int(d.name)] = int(fields[1])
-            except (FileNotFoundError, ProcessLookupError, IndexError):
-                continue
-    out: set[int] = set()
-    frontier = {pid}
-    while frontier:
-        frontier = {c for c, p in parents.items() if p in frontier} - out
-        out |= frontier
-    return out
-
-
-def alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return state not in ("Z", "X")
-
-
 def serve(data: Path, port: int) -> tuple[subprocess.Popen[str], str]:
     env = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "DM4D_API_KEYS")}
-    env.update(
-        DM4D_STUB_STEP_S="0.02",
-        DM4D_HEARTBEAT_S="1",
-        DM4D_HEARTBEAT_GRACE_S="3",
-        DM4D_REAPER_INTERVAL_S="0.5",
-        DM4D_EVENTS_BLOCK_MS="300",
-        DM4D_STAGE_RUNNER=STUB,
-    )
+    env.update(SERVE_ENV)
     proc = subprocess.Popen(
         [*DM4D, "serve", "--port", str(port), "--data-dir", str(data)],
         env=env,

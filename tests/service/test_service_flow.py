@@ -15,7 +15,7 @@ from typing import Any
 
 import httpx
 import pytest
-from svc_stack import ALICE, BOB, Stack
+from svc_stack import ALICE, BOB, Stack, alive, post_video
 from websockets.sync.client import connect
 
 pytestmark = pytest.mark.redis
@@ -24,11 +24,7 @@ TERMINAL = {"succeeded", "failed", "canceled"}
 
 def create(stack: Stack, video: Path, **options: Any) -> dict[str, Any]:
     with stack.client() as c:
-        r = c.post(
-            "/v1/jobs",
-            files={"video": (video.name, video.read_bytes(), "video/mp4")},
-            data={"options": json.dumps(options)},
-        )
+        r = post_video(c, video, **options)
     assert r.status_code == 201, r.text
     return r.json()
 
@@ -66,15 +62,6 @@ def ws_events(
             if limit is not None and len(out) >= limit:
                 break
     return out
-
-
-def alive(pid: int) -> bool:
-    """Running (not a zombie waiting for a reaper that may not exist in a container)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return state not in ("Z", "X")
 
 
 def stream_key(eid: str) -> tuple[int, int]:

@@ -24,11 +24,9 @@ measured 7.45 s; 3.4 s with it at 4 s.
 
 from __future__ import annotations
 
-import json
 import os
 import random
 import signal
-import subprocess
 import time
 from collections.abc import Iterator
 from datetime import datetime
@@ -37,10 +35,9 @@ from typing import Any
 
 import httpx
 import pytest
-from svc_stack import DM4D, STUB
+from svc_stack import ServeProcess, children
 
-from service.embedded import find_redis_server, free_port
-from service.supervisor import STATUS_FILE
+from service.embedded import find_redis_server
 
 TERMINAL = {"succeeded", "failed", "canceled"}
 STAGES = ("preprocess", "coarse", "refine", "tracks", "dynamic", "export")
@@ -50,46 +47,19 @@ STUB_STEPS = 6  # the stages without a steps option
 STEP_S = 0.08
 
 
-def alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return state not in ("Z", "X")
-
-
-def children(pid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid == pid and alive(int(d.name)):
-            out.append(int(d.name))
-    return out
-
-
 def parse_time(s: str) -> float:
     return datetime.fromisoformat(s.replace("Z", "+00:00")).timestamp()
 
 
-class Serve:
+class Serve(ServeProcess):
+    """``dm4d serve --workers 2`` with the soak's settings."""
+
     def __init__(self, data: Path) -> None:
-        self.data = data
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        env = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "DM4D_API_KEYS")}
-        env.update(
+        super().__init__(
+            data,
+            workers=2,
             DM4D_STUB_STEP_S=str(STEP_S),
             DM4D_STUB_STEPS=str(STUB_STEPS),
-            DM4D_HEARTBEAT_S="1",
-            DM4D_HEARTBEAT_GRACE_S="3",
-            DM4D_REAPER_INTERVAL_S="0.5",
-            DM4D_EVENTS_BLOCK_MS="300",
-            DM4D_STAGE_RUNNER=STUB,
             DM4D_RETRY_INTERVALS="1",
             DM4D_RETRY_MAX="6",  # several kills may hit one stage
             DM4D_REDIS_RETRY_MAX_S="1",
@@ -97,49 +67,15 @@ class Serve:
             DM4D_RESTART_LIMIT="20",
             DM4D_MAX_ACTIVE_JOBS_PER_KEY=str(N_JOBS),
         )
-        data.mkdir(parents=True, exist_ok=True)
-        self.out_path = data.parent / "serve.out"
-        self.out = self.out_path.open("w+")
-        self.proc = subprocess.Popen(
-            [*DM4D, "serve", "--port", str(self.port), "--data-dir", str(data), "--workers", "2"],
-            env=env,
-            stdout=self.out,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.key = ""
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and self.proc.poll() is None:
-            text = self.out_path.read_text(errors="replace")
-            if "press Ctrl-C" in text:
-                self.key = text.split("API key (development mode): ", 1)[1].split()[0]
-                break
-            time.sleep(0.1)
-        assert self.key, self.out_path.read_text(errors="replace")
 
-    def client(self) -> httpx.Client:
-        return httpx.Client(
-            base_url=self.url, headers={"Authorization": f"Bearer {self.key}"}, timeout=10
-        )
-
-    def logs(self) -> str:
-        return "\n".join(
-            f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
-            for p in sorted((self.data / "logs").glob("*.log"))
-        )
-
-    def pids(self) -> dict[str, int]:
-        status = json.loads((self.data / STATUS_FILE).read_text())
-        return {n: p["pid"] for n, p in status["processes"].items()}
+    def client(self, timeout: float = 10) -> httpx.Client:
+        return super().client(timeout)
 
     def wait_restored(self, name: str | None, old_pid: int | None, timeout: float = 40) -> None:
+        """Child ``name`` running again (when given), then /healthz and /readyz answering."""
         deadline = time.monotonic() + timeout
-        while name is not None:
-            p = json.loads((self.data / STATUS_FILE).read_text())["processes"][name]
-            if p["state"] == "running" and p["pid"] not in (None, old_pid) and alive(p["pid"]):
-                break
-            assert time.monotonic() < deadline, f"{name} was not restarted\n{self.logs()}"
-            time.sleep(0.05)
+        if name is not None:
+            self.wait_restarted(name, old_pid, timeout)
         with httpx.Client(base_url=self.url, timeout=2) as c:
             for path in ("/healthz", "/readyz"):
                 while True:
@@ -162,17 +98,6 @@ class Serve:
                 pass
             time.sleep(0.1)
         raise AssertionError(f"GET {path} kept failing\n{self.logs()}")
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-        try:
-            return self.proc.wait(90)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.proc.wait(10)
-        finally:
-            self.out.close()
 
 
 @pytest.fixture
@@ -224,18 +149,8 @@ def test_soak_random_kills(serve: Serve, videos: dict[str, Path]) -> None:
     s = serve
     t_start = time.monotonic()
     rng = random.Random(20261222)
-    jobs: list[str] = []
+    jobs = [s.create(videos["good"], **OPTIONS) for _ in range(N_JOBS)]
     with s.client() as c:
-        video = videos["good"].read_bytes()
-        for _ in range(N_JOBS):
-            r = c.post(
-                "/v1/jobs",
-                files={"video": ("clip.mp4", video, "video/mp4")},
-                data={"options": json.dumps(OPTIONS)},
-            )
-            assert r.status_code == 201, r.text
-            jobs.append(str(r.json()["id"]))
-
         # -- resume latency: kill the horse of a running dynamic stage, 10 jobs behind ----
         deadline = time.monotonic() + 120
         while True:

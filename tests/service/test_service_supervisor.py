@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,9 +15,9 @@ from typing import Any
 
 import httpx
 import pytest
-from svc_stack import DM4D, STUB
+from svc_stack import ServeProcess, alive
 
-from service.embedded import find_redis_server, free_port
+from service.embedded import find_redis_server
 from service.supervisor import (
     STATUS_FILE,
     STORM_EXIT,
@@ -163,91 +162,16 @@ def test_readyz_summary_only_under_serve(tmp_path: Path, monkeypatch: pytest.Mon
 
 
 # -- the real dm4d serve ---------------------------------------------------------------------
-def alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return state not in ("Z", "X")
-
-
-class Serve:
-    """A running ``dm4d serve`` with the stub stages and fast test settings."""
+class Serve(ServeProcess):
+    """``dm4d serve`` with fast retries and restarts."""
 
     def __init__(self, data: Path, **env: str) -> None:
-        self.data = data
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        full = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "DM4D_API_KEYS")}
-        full.update(
-            DM4D_STUB_STEP_S="0.02",
-            DM4D_HEARTBEAT_S="1",
-            DM4D_HEARTBEAT_GRACE_S="3",
-            DM4D_REAPER_INTERVAL_S="0.5",
-            DM4D_EVENTS_BLOCK_MS="300",
-            DM4D_STAGE_RUNNER=STUB,
-            DM4D_RETRY_INTERVALS="1",
-            DM4D_REDIS_RETRY_MAX_S="1",
-            DM4D_RESTART_BACKOFF_S="0.2",
-        )
-        full.update(env)
-        self.out = (data.parent / "serve.out").open("w+")
-        data.mkdir(parents=True, exist_ok=True)
-        self.proc = subprocess.Popen(
-            [*DM4D, "serve", "--port", str(self.port), "--data-dir", str(data)],
-            env=full,
-            stdout=self.out,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.key = ""
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and self.proc.poll() is None:
-            text = self.output()
-            if "press Ctrl-C" in text:
-                self.key = text.split("API key (development mode): ", 1)[1].split()[0]
-                break
-            time.sleep(0.1)
-        assert self.key, self.output()
-
-    def output(self) -> str:
-        return (self.data.parent / "serve.out").read_text(errors="replace")
-
-    def status(self) -> dict[str, Any]:
-        return json.loads((self.data / STATUS_FILE).read_text())
-
-    def pids(self) -> dict[str, int]:
-        return {n: p["pid"] for n, p in self.status()["processes"].items()}
-
-    def wait_restarted(self, name: str, old_pid: int, timeout: float = 30.0) -> int:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            p = self.status()["processes"][name]
-            if p["state"] == "running" and p["pid"] not in (None, old_pid) and alive(p["pid"]):
-                return int(p["pid"])
-            time.sleep(0.05)
-        raise AssertionError(f"{name} was not restarted\n{self.output()}\n{self.logs()}")
-
-    def client(self) -> httpx.Client:
-        return httpx.Client(
-            base_url=self.url, headers={"Authorization": f"Bearer {self.key}"}, timeout=30
-        )
-
-    def logs(self) -> str:
-        return "\n".join(
-            f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
-            for p in sorted((self.data / "logs").glob("*.log"))
-        )
-
-    def create(self, video: Path, **options: Any) -> str:
-        with self.client() as c:
-            r = c.post(
-                "/v1/jobs",
-                files={"video": (video.name, video.read_bytes(), "video/mp4")},
-                data={"options": json.dumps(options)},
-            )
-        assert r.status_code == 201, r.text
-        return str(r.json()["id"])
+        fast = {
+            "DM4D_RETRY_INTERVALS": "1",
+            "DM4D_REDIS_RETRY_MAX_S": "1",
+            "DM4D_RESTART_BACKOFF_S": "0.2",
+        }
+        super().__init__(data, **(fast | env))
 
     def wait_job(self, jid: str, pred: Any, timeout: float = 60.0) -> dict[str, Any]:
         deadline = time.monotonic() + timeout
@@ -262,17 +186,6 @@ class Serve:
                 if time.monotonic() > deadline:
                     raise AssertionError(f"timed out; job is {job}\n{self.logs()}")
                 time.sleep(0.1)
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-        try:
-            return self.proc.wait(90)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.proc.wait(10)
-        finally:
-            self.out.close()
 
 
 @pytest.fixture

@@ -119,3 +119,55 @@ def test_export_obj_ply_glb_usdz(job, dyn, tmp_path, capsys):
     capsys.readouterr()
     assert main(["export", str(tmp_path / "nope"), "--format", "obj", "--out", str(tmp_path)]) == 2
     assert "dm4d export: error [missing_result]" in capsys.readouterr().err
+
+
+def test_inspect_shows_the_input_camera(job, capsys):
+    from pipeline.stages import preprocess
+
+    rec = preprocess.load(job / "preprocess").record
+    cam = rec.input_camera()
+    assert main(["inspect", str(job), "--no-validate"]) == 0
+    out = capsys.readouterr().out
+    assert f"camera:      input view {rec.source_width}x{rec.source_height} px" in out
+    assert f"principal point ({cam.K[0, 2]:.2f}, {cam.K[1, 2]:.2f})" in out
+    assert "material:    /Result/Materials/VertexColor" in out
+    assert main(["inspect", str(job), "--json", "--no-validate"]) == 0
+    c = json.loads(capsys.readouterr().out)["input_camera"]
+    np.testing.assert_allclose(c["K"], cam.K, rtol=1e-6)
+    np.testing.assert_allclose(c["viewmat"], cam.viewmat, atol=1e-9)
+
+
+def test_export_splats_and_arkit(job, dyn, tmp_path, capsys):
+    import gsply
+
+    from pipeline.export import read_usd
+
+    result = read_usd(job / "export" / "result.usdc")
+    out = tmp_path / "s"
+    argv = ["export", str(job), "--format", "splat-ply", "--frames", "0,3", "--out", str(out)]
+    assert main(argv) == 0
+    assert "wrote 2 PLY files (splats_0000.ply" in capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == ["splats_0000.ply", "splats_0003.ply"]
+    d = gsply.plyread(str(out / "splats_0003.ply"))
+    np.testing.assert_array_equal(d.means, result.gs_positions[3])
+    np.testing.assert_allclose(d.means, dyn.gs_means[3][np.argsort(
+        dyn.gaussians.face_index.numpy(), kind="stable")], atol=1e-6)  # fmt: skip
+    assert main(["export", str(job), "--format", "spz", "--out", str(tmp_path / "z")]) == 0
+    assert len(list((tmp_path / "z").glob("splats_*.spz"))) == dyn.verts.shape[0]
+    z = gsply.read_spz(str(tmp_path / "z" / "splats_0001.spz"))
+    assert np.abs(z.means - result.gs_positions[1]).max() <= 2.0**-13 + 1e-7
+    assert main(["export", str(job), "--format", "usdz-arkit", "--out", str(tmp_path / "a")]) == 0
+    assert (tmp_path / "a" / "result_arkit.usdz").is_file()
+    capsys.readouterr()
+    assert main(["export", str(job), "--format", "glb", "--frames", "1", "--out", str(out)]) == 2
+    assert "[bad_options]" in capsys.readouterr().err
+    assert main(["export", str(job), "--format", "spz", "--frames", "9", "--out", str(out)]) == 2
+    assert "[bad_frames]" in capsys.readouterr().err
+
+
+def test_export_help_lists_the_formats(capsys):
+    with pytest.raises(SystemExit):
+        main(["export", "--help"])
+    out = capsys.readouterr().out
+    for word in ("splat-ply", "spz", "usdz-arkit", "f_dc_0", "wxyz", "--frames", "logit"):
+        assert word in out

@@ -36,6 +36,7 @@ def test_help_documents_every_option(capsys):
     out = capsys.readouterr().out
     words = ["RESULT", "--azimuth", "--elevation", "--frames", "--res", "--mesh", "--out"]
     words += ["--backend", "0-10", "frame_0000.png", "mesh_0000.png", "exit codes", "+Z"]
+    words += ["--input-view", "--alpha", "input camera"]
     for opt in words:
         assert opt in out
 

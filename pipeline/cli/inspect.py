@@ -10,7 +10,9 @@ from pipeline.cli.render import CliError, fail, resolve_result
 
 _DESCRIPTION = """\
 Print what a dm4d result holds: frames, fps and time range, vertex / face / Gaussian
-counts, the bounding box over all frames, the provenance recorded when it was written (job
+counts, the bounding box over all frames, the material, the input camera (the input
+video's framing: image size, focal lengths, principal point, position and viewing
+direction), the provenance recorded when it was written (job
 id, code version, input file and its sha256, the configuration) and the result of the
 checks (OpenUSD's UsdValidation validators plus dm4d's own layout checks: array lengths at
 every time sample, finite values, unit quaternions, Gaussians on their bound faces, ...).
@@ -23,7 +25,9 @@ _EPILOG = """\
 --json prints one JSON object: path, size_bytes, frames, fps, start_time_code,
   end_time_code, duration_s, vertices, faces, gaussians, sh_degree, bounds [[min xyz],
   [max xyz]] (mesh), splat_bounds (centres +- 3 sigma), up_axis, meters_per_unit,
-  format_version, face_frame, guide_points, thumbnail, provenance, and validation
+  format_version, face_frame, guide_points, thumbnail, material (bound material path or
+  null), input_camera (null, or {width, height, fx, fy, cx, cy, fov_x_deg, fov_y_deg,
+  position, forward, K, viewmat}), provenance, and validation
   {checked, valid, errors: [...], warnings: [...]}.
 
 exit codes: 0 valid, 1 the checks found errors (listed), 2 RESULT missing, unreadable or
@@ -96,6 +100,18 @@ def _box(b: list[list[float]] | None) -> str:
     )
 
 
+def _camera(c: dict[str, Any] | None) -> str:
+    if not c:
+        return "none (no input camera recorded)"
+    pos = ", ".join(f"{x:.4f}" for x in c["position"])
+    fwd = ", ".join(f"{x:.4f}" for x in c["forward"])
+    return (
+        f"input view {c['width']}x{c['height']} px, f {c['fx']:.2f}/{c['fy']:.2f} px, "
+        f"principal point ({c['cx']:.2f}, {c['cy']:.2f}), fov {c['fov_x_deg']:.2f} x "
+        f"{c['fov_y_deg']:.2f} deg, at [{pos}] looking [{fwd}]"
+    )
+
+
 def format_info(info: dict[str, Any]) -> str:
     """The human-readable report of ``dm4d inspect``."""
     prov = info.get("provenance") or {}
@@ -115,6 +131,8 @@ def format_info(info: dict[str, Any]) -> str:
         f"format version {info['format_version']}, thumbnail {info['thumbnail'] or 'none'}"
         + (", guide points" if info["guide_points"] else ""),
         f"face frame:  {info['face_frame']}",
+        f"material:    {info.get('material') or 'none'}",
+        f"camera:      {_camera(info.get('input_camera'))}",
         f"job id:      {prov.get('job_id', '-')}",
         f"code:        {prov.get('code_version', '-')}",
         f"input:       {inp.get('name', '-')} (sha256 {inp.get('sha256') or '-'})",

@@ -1,5 +1,5 @@
 """``dm4d render RESULT --azimuth A --elevation E --out DIR``: render a result file from any
-orbit camera, one PNG per frame.
+orbit camera, or (``--input-view``) through the input video's camera, one PNG per frame.
 
 Also home of the helpers the result commands share (``inspect``, ``export``): finding the
 result file of RESULT and parsing frame lists.
@@ -11,6 +11,7 @@ import argparse
 import dataclasses
 import sys
 from pathlib import Path
+from typing import Any
 
 USD_SUFFIXES = (".usdc", ".usd", ".usdz")
 BACKENDS = ("auto", "cpu", "reference", "cuda")  # literal: `dm4d --help` must not import torch
@@ -21,7 +22,12 @@ camera around the origin, on a white background, one PNG per frame. The camera f
 dm4d conventions: distance 3.8, vertical field of view 20 deg, azimuth 0 on +Z looking at
 the origin, azimuth growing towards +X, elevation towards +Y (Y up). The reference view of
 the input video is azimuth 0, elevation 0; render it at the job's working resolution
-(preprocess.resolution) to compare with the input frames.
+(preprocess.resolution) to compare with the working frames of preprocess.
+
+--input-view renders through the result's input camera (/Result/InputCamera, recorded
+from the preprocess crop) instead: the input video's own framing, at its full resolution,
+so the PNGs line up pixel for pixel with the input video's frames (no registration) and
+can be compared with them or composited over them (--alpha).
 
 RESULT is a result file (.usdc, .usd or .usdz), a job folder (its export/result.usdc is
 used) or a folder holding result.usdc.
@@ -32,15 +38,17 @@ frames (--frames): comma-separated time codes and inclusive ranges, e.g. 0,3,5 o
   0-3,8; 'all' (default) renders every frame. Frame i of T is USD time code i.
 
 output (DIR, created if needed):
-  frame_0000.png ...        the Gaussians of each chosen frame (RGB, white background)
+  frame_0000.png ...        the Gaussians of each chosen frame (RGB, white background;
+                            with --alpha RGBA with straight alpha, transparent background)
   mesh_0000.png ...         with --mesh: the mesh with its baked vertex colours, Lambert-shaded
-                            (light at the camera), composited on white
+                            (light at the camera), composited on white (RGBA with --alpha)
 
 exit codes: 0 done, 2 missing or invalid RESULT, bad frames or options (one line on stderr).
 
 examples:
   dm4d render jobs/clip --azimuth 0 --elevation 0 --res 256 --out renders/ref
   dm4d render out/result.usdc --azimuth 90 --elevation 15 --frames 0-7 --mesh --out renders/side
+  dm4d render jobs/clip --input-view --alpha --out renders/input   # overlay on the video
 """
 
 
@@ -151,22 +159,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("result", metavar="RESULT", help="result.usdc/.usdz, or a job folder")
     p.add_argument(
-        "--azimuth", type=_angle(-1e6, 1e6), default=0.0, metavar="A",
-        help="camera azimuth in degrees (0 = on +Z, the reference view; 90 = on +X)",
+        "--azimuth", type=_angle(-1e6, 1e6), default=None, metavar="A",
+        help="camera azimuth in degrees (default 0 = on +Z, the reference view; 90 = on +X)",
     )  # fmt: skip
     p.add_argument(
-        "--elevation", type=_angle(-90, 90), default=0.0, metavar="E",
-        help="camera elevation in degrees, in (-90, 90) (positive = from above)",
+        "--elevation", type=_angle(-90, 90), default=None, metavar="E",
+        help="camera elevation in degrees, in (-90, 90) (default 0; positive = from above)",
+    )  # fmt: skip
+    p.add_argument(
+        "--input-view", action="store_true",
+        help="render through the input video's camera at the input's resolution (not with "
+        "--azimuth, --elevation or --res)",
     )  # fmt: skip
     p.add_argument(
         "--frames", default="all", metavar="LIST",
         help="frames to render: 0,3,5 or 0-10 or 0-3,8 or all (default)",
     )  # fmt: skip
     p.add_argument(
-        "--res", type=_resolution, default=512, metavar="R",
+        "--res", type=_resolution, default=None, metavar="R",
         help="image side in pixels (square, default 512)",
     )  # fmt: skip
     p.add_argument("--mesh", action="store_true", help="also render the mesh (mesh_%%04d.png)")
+    p.add_argument(
+        "--alpha", action="store_true",
+        help="write RGBA PNGs (straight alpha, transparent background) instead of RGB on white",
+    )  # fmt: skip
     p.add_argument(
         "--backend", choices=BACKENDS, default="auto",
         help="Gaussian renderer: auto (cuda with gsplat, else the CPU rasterizer), cpu, "
@@ -192,6 +209,12 @@ def _render(args: argparse.Namespace) -> int:
     from pipeline.render import RenderError, render
     from pipeline.structures import Gaussians
 
+    orbit_args = [a for a in ("azimuth", "elevation", "res") if getattr(args, a) is not None]
+    if args.input_view and orbit_args:
+        raise CliError(
+            "bad_options",
+            f"--input-view takes the input camera; it cannot be combined with --{orbit_args[0]}",
+        )
     path = resolve_result(args.result)
     try:
         n = open_usd(path).n_frames or 0
@@ -199,15 +222,26 @@ def _render(args: argparse.Namespace) -> int:
         stream = open_usd(path, frames)
     except ExportError as exc:
         raise CliError("invalid_result", str(exc)) from exc
+    static = stream.static
+    cam: Any
+    if args.input_view:
+        cam = static.input_camera
+        if cam is None:
+            raise CliError(
+                "no_input_camera",
+                f"{path} has no input camera (/Result/InputCamera); results exported before "
+                "it existed need their export stage re-run",
+            )
+        view = f"input view {cam.width}x{cam.height}px"
+    else:
+        az, el, res = args.azimuth or 0.0, args.elevation or 0.0, args.res or 512
+        cam = OrbitCamera(float(az), float(el), DEFAULT_DISTANCE, DEFAULT_FOV_Y_DEG, res, res)
+        view = f"azimuth {az:g}, elevation {el:g}, {res}px"
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError("bad_out", f"--out {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
-    cam = OrbitCamera(
-        float(args.azimuth), float(args.elevation), DEFAULT_DISTANCE, DEFAULT_FOV_Y_DEG,
-        args.res, args.res,
-    )  # fmt: skip
-    static = stream.static
+    background = None if args.alpha else (1.0, 1.0, 1.0)
     written = 0
     try:
         for t, frame in zip(frames, stream.checked()):
@@ -215,21 +249,23 @@ def _render(args: argparse.Namespace) -> int:
             if args.backend == "cuda":  # gsplat takes CUDA tensors
                 g = Gaussians(*(getattr(g, f.name).cuda() for f in dataclasses.fields(g)))
             with torch.no_grad():
-                img = render(g, cam, background=(1.0, 1.0, 1.0), backend=args.backend).rgb
-            write_png(img.clamp(0, 1).cpu().numpy(), out / f"frame_{t:04d}.png")
+                o = render(g, cam, background=background, backend=args.backend)
+            img = o.rgb.cpu().numpy()
+            if args.alpha:  # premultiplied over nothing -> straight alpha
+                a = o.alpha.cpu().numpy()
+                img = np.dstack([img / np.maximum(a, 1e-8), a])
+            write_png(np.clip(img, 0, 1), out / f"frame_{t:04d}.png")
             written += 1
             if args.mesh:
                 from pipeline.synthetic.raster import composite_on_white, render_mesh
 
                 rgba = render_mesh(frame.verts, static.faces, static.vert_colors, cam)
-                write_png(np.clip(composite_on_white(rgba), 0, 1), out / f"mesh_{t:04d}.png")
+                mesh_img = rgba if args.alpha else composite_on_white(rgba)
+                write_png(np.clip(mesh_img, 0, 1), out / f"mesh_{t:04d}.png")
                 written += 1
     except ExportError as exc:
         raise CliError("invalid_result", str(exc)) from exc
     except (RenderError, RuntimeError) as exc:  # e.g. --backend cuda without CUDA
         raise CliError("render_failed", str(exc)) from exc
-    print(
-        f"wrote {written} PNGs of {len(frames)} frame(s) to {out} "
-        f"(azimuth {args.azimuth:g}, elevation {args.elevation:g}, {args.res}px, from {path})"
-    )
+    print(f"wrote {written} PNGs of {len(frames)} frame(s) to {out} ({view}, from {path})")
     return 0

@@ -188,3 +188,120 @@ def sample_orbit_cameras(
         orbit_camera(a, e, resolution=resolution, distance=distance, fov_y_deg=fov_y_deg)
         for a, e in zip(az, el)
     ]
+
+
+_FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes <-> OpenGL ones
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """A general pinhole camera: ``viewmat`` (4x4 world -> camera, OpenCV axes), ``K``
+    (3x3, no skew, principal point anywhere) and the image size in pixels.
+
+    What the renderer takes (like :class:`OrbitCamera`), for views that are not an orbit
+    camera with a centred principal point, e.g. the input video's camera
+    (:func:`crop_camera`). Arrays are float64 copies.
+    """
+
+    viewmat: np.ndarray
+    K: np.ndarray  # noqa: N815 - the conventional name
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        put = object.__setattr__
+        for name, shape in (("viewmat", (4, 4)), ("K", (3, 3))):
+            a = np.array(getattr(self, name), dtype=np.float64)
+            if a.shape != shape:
+                raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+            if not np.isfinite(a).all():
+                raise ValueError(f"{name} must be finite, got {a.tolist()}")
+            put(self, name, a)
+        K = self.K
+        if K[0, 1] != 0 or K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+            raise ValueError(f"K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+        if not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise ValueError(f"K focal lengths must be positive, got {K[0, 0]}, {K[1, 1]}")
+        R = self.viewmat[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) <= 0:
+            raise ValueError("viewmat must hold a rotation (orthonormal, det +1) in [:3, :3]")
+        if not np.allclose(self.viewmat[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+            raise ValueError(f"viewmat's last row must be [0, 0, 0, 1], got {self.viewmat[3]}")
+        self.viewmat[3] = [0.0, 0.0, 0.0, 1.0]
+        ints = (int, np.integer)
+        if not (isinstance(self.width, ints) and isinstance(self.height, ints)):
+            raise TypeError(f"width/height must be int, got {self.width!r}, {self.height!r}")
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"width/height must be >= 1, got {self.width}x{self.height}")
+        put(self, "width", int(self.width))
+        put(self, "height", int(self.height))
+
+    @property
+    def c2w(self) -> np.ndarray:
+        """4x4 camera-to-world matrix (OpenCV axes), float64."""
+        return np.linalg.inv(self.viewmat)
+
+    @property
+    def position(self) -> np.ndarray:
+        """Camera centre in world coordinates, float64 (3,)."""
+        return self.c2w[:3, 3]
+
+    @property
+    def c2w_gl(self) -> np.ndarray:
+        """4x4 camera-to-world with the camera axes of OpenGL, USD and glTF (x right,
+        y up, looking down -z): :attr:`c2w` with its y and z columns negated."""
+        return self.c2w @ _FLIP_YZ
+
+    @classmethod
+    def from_c2w_gl(cls, c2w_gl: np.ndarray, K: np.ndarray, width: int, height: int):
+        """Inverse of :attr:`c2w_gl`."""
+        c2w = np.asarray(c2w_gl, dtype=np.float64) @ _FLIP_YZ
+        return cls(np.linalg.inv(c2w), K, width, height)
+
+    def to_dict(self) -> dict:
+        return {
+            "width": self.width,
+            "height": self.height,
+            "K": self.K.tolist(),
+            "viewmat": self.viewmat.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PinholeCamera:
+        return cls(np.asarray(d["viewmat"]), np.asarray(d["K"]), int(d["width"]), int(d["height"]))
+
+    def project(
+        self, points: Float[Tensor, "*B 3"]
+    ) -> tuple[Float[Tensor, "*B 2"], Float[Tensor, "*B"]]:
+        """World points -> (pixel coordinates, camera-space depth). Differentiable."""
+        return project_points(points, self.viewmat, self.K)
+
+
+def crop_camera(
+    working: OrbitCamera | PinholeCamera,
+    crop_x0: float,
+    crop_y0: float,
+    scale: float,
+    width: int,
+    height: int,
+) -> PinholeCamera:
+    """The camera of the full (uncropped) image whose crop ``working`` sees.
+
+    A working pixel u comes from image pixel ``crop_x0 + u / scale`` (the same for v with
+    ``crop_y0``; continuous pixel coordinates, centres at + 0.5, so the map is exact for any
+    point). The pose is ``working``'s; the intrinsics become ``fx / scale`` and
+    ``crop_x0 + cx / scale`` (likewise in y), and the image is ``width`` x ``height``.
+    """
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be positive and finite, got {scale!r}")
+    if not (math.isfinite(crop_x0) and math.isfinite(crop_y0)):
+        raise ValueError(f"crop_x0/crop_y0 must be finite, got {crop_x0!r}, {crop_y0!r}")
+    K = np.array(working.K, dtype=np.float64)
+    K_full = np.array(
+        [
+            [K[0, 0] / scale, 0.0, crop_x0 + K[0, 2] / scale],
+            [0.0, K[1, 1] / scale, crop_y0 + K[1, 2] / scale],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    return PinholeCamera(np.array(working.viewmat, dtype=np.float64), K_full, width, height)

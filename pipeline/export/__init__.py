@@ -3,11 +3,13 @@ OBJ/PLY sequences, mp4/PNG previews.
 
 Owns the typed in-memory result (:mod:`~pipeline.export.result`), the face-binding maths
 as stored in files (:mod:`~pipeline.export.binding`), the writers and readers
-(:mod:`~pipeline.export.usd`, :mod:`~pipeline.export.gltf`, :mod:`~pipeline.export.video`)
-and their checks. The file layout is documented in docs/results.md.
+(:mod:`~pipeline.export.usd`, :mod:`~pipeline.export.gltf`, :mod:`~pipeline.export.video`,
+:mod:`~pipeline.export.splats` for 3DGS PLY and SPZ) and their checks. The file layout is
+documented in docs/results.md.
 
 Import direction: imports ``pipeline.structures``, ``pipeline.conventions`` and
-``pipeline.geometry`` (and, lazily inside :func:`turntable_frames`, ``pipeline.render``);
+``pipeline.geometry`` (and, lazily inside :func:`turntable_frames`, ``pipeline.render``;
+``gsply`` inside :func:`write_splat_spz`);
 imported by ``pipeline.stages`` and above. One root exception: :class:`ExportError`.
 """
 
@@ -22,7 +24,14 @@ from pipeline.export.binding import (
     world_quats,
 )
 from pipeline.export.errors import ExportError, Problem
-from pipeline.export.gltf import GlbAnimation, WrittenGlb, read_glb, write_glb, write_mesh_sequence
+from pipeline.export.gltf import (
+    GlbAnimation,
+    WrittenGlb,
+    gltf_camera,
+    read_glb,
+    write_glb,
+    write_mesh_sequence,
+)
 from pipeline.export.result import (
     SH_C0,
     AnimatedResult,
@@ -35,17 +44,28 @@ from pipeline.export.result import (
     sh0_to_rgb,
     srgb_to_linear,
 )
+from pipeline.export.splats import (
+    ply_property_names,
+    splat_records,
+    write_splat_ply,
+    write_splat_sequence,
+    write_splat_spz,
+)
 from pipeline.export.usd import (
     WrittenUsd,
+    arkit_problems,
+    camera_summary,
     describe_usd,
     open_usd,
     quats_from_vt,
     quats_to_vt,
+    read_input_camera,
     read_usd,
     usd_frame_count,
     validate_usd,
     write_usd,
     write_usdz,
+    write_usdz_arkit,
 )
 from pipeline.export.video import (
     png_bytes,
@@ -69,24 +89,30 @@ __all__ = [
     "ResultStatic",
     "WrittenGlb",
     "WrittenUsd",
+    "arkit_problems",
     "binding_positions",
+    "camera_summary",
     "describe_usd",
     "face_frames_wxyz",
     "face_sort_order",
     "frame_gaussians",
     "gaussians_at",
+    "gltf_camera",
     "linear_to_srgb",
     "local_quats",
     "open_usd",
+    "ply_property_names",
     "png_bytes",
     "quats_from_vt",
     "quats_to_vt",
     "read_glb",
+    "read_input_camera",
     "read_mp4",
     "read_usd",
     "rgb_to_sh0",
     "sh0_to_rgb",
     "side_by_side",
+    "splat_records",
     "srgb_to_linear",
     "surface_binding",
     "to_uint8",
@@ -98,6 +124,10 @@ __all__ = [
     "write_mesh_sequence",
     "write_mp4",
     "write_png",
+    "write_splat_ply",
+    "write_splat_sequence",
+    "write_splat_spz",
     "write_usd",
     "write_usdz",
+    "write_usdz_arkit",
 ]

@@ -9,6 +9,13 @@ plays in three.js (GLTFLoader + AnimationMixer) and imports into Blender as shap
 with an action. The material is unlit white (KHR_materials_unlit) times the vertex
 colours, so the baked colours show as they are.
 
+With an input camera (:attr:`ResultStatic.input_camera`) a second node ``InputCamera``
+holds a perspective glTF camera at that pose (:func:`gltf_camera`). glTF cameras have no
+principal-point offset, so the camera is widened to be symmetric about the principal point:
+rendering it at ``extras.dm4d.renderSize`` and cutting the ``width`` x ``height`` window at
+``extras.dm4d.cropOrigin`` gives the input frame exactly (the plain render is the input
+frame only when the crop was centred); ``extras.dm4d`` also carries K and the image size.
+
 Gaussians are not part of glTF core; the GLB carries the mesh only.
 """
 
@@ -24,6 +31,7 @@ import numpy as np
 import torch
 
 from pipeline import fileio
+from pipeline.conventions.cameras import PinholeCamera
 from pipeline.export.errors import ExportError
 from pipeline.export.result import (
     AnimatedResult,
@@ -61,6 +69,36 @@ class _Blob:
             self.parts.append(b"\0" * pad)
             self.size += pad
         return len(self.views) - 1
+
+
+CAMERA_ZNEAR, CAMERA_ZFAR = 0.01, 100.0
+
+
+def gltf_camera(cam: PinholeCamera) -> tuple[dict, list[float], dict]:
+    """``(perspective, node matrix, extras)`` of the glTF camera for ``cam``: the
+    perspective (yfov, aspectRatio, znear, zfar) of the image widened to
+    ``renderSize`` = (2 max(cx, W - cx), 2 max(cy, H - cy)) so the principal point is its
+    centre, the column-major camera-to-world matrix (glTF camera axes), and the recipe."""
+    if not isinstance(cam, PinholeCamera):
+        raise ExportError(f"cam must be a PinholeCamera, got {type(cam).__name__}")
+    W, H = cam.width, cam.height
+    fx, fy, cx, cy = (float(v) for v in (cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]))
+    rw, rh = 2 * max(cx, W - cx), 2 * max(cy, H - cy)
+    persp = {
+        "yfov": float(2 * np.arctan(0.5 * rh / fy)),
+        "aspectRatio": float((rw / fx) / (rh / fy)),
+        "znear": CAMERA_ZNEAR,
+        "zfar": CAMERA_ZFAR,
+    }
+    matrix = [float(x) for x in cam.c2w_gl.flatten(order="F")]
+    extras = {
+        "width": W,
+        "height": H,
+        "K": cam.K.tolist(),
+        "renderSize": [rw, rh],
+        "cropOrigin": [rw / 2 - cx, rh / 2 - cy],
+    }
+    return persp, matrix, extras
 
 
 @dataclass(frozen=True)
@@ -174,11 +212,25 @@ def write_glb(
                 ],
             )
         )
+    nodes = [g.Node(name="Result", mesh=0)]
+    cameras = []
+    if static.input_camera is not None:
+        persp, matrix, cam_extras = gltf_camera(static.input_camera)
+        cameras.append(
+            g.Camera(
+                name="InputCamera",
+                type="perspective",
+                perspective=g.Perspective(**persp),
+                extras={"dm4d": cam_extras},
+            )
+        )
+        nodes.append(g.Node(name="InputCamera", camera=0, matrix=matrix))
     gltf = g.GLTF2(
         asset=g.Asset(version="2.0", generator="dm4d pipeline.export"),
         scene=0,
-        scenes=[g.Scene(nodes=[0])],
-        nodes=[g.Node(name="Result", mesh=0)],
+        scenes=[g.Scene(nodes=list(range(len(nodes))))],
+        nodes=nodes,
+        cameras=cameras,
         meshes=[mesh],
         materials=[material],
         accessors=accessors,

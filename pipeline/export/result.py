@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.conventions.cameras import PinholeCamera
 from pipeline.export.errors import ExportError
 
 SH_C0 = 0.28209479177387814  # degree-0 real SH basis constant: colour = 0.5 + SH_C0 * sh0
@@ -151,6 +152,8 @@ class ResultStatic:
     gs_sh0: np.ndarray  # float32 [N, 3] SH degree-0 coefficients
     fps: float
     provenance: dict = field(default_factory=dict)  # JSON-serialisable
+    # the input video's camera in the result's world (full source frame), when known
+    input_camera: PinholeCamera | None = None
 
     def __post_init__(self) -> None:
         own = "ResultStatic"
@@ -208,6 +211,11 @@ class ResultStatic:
             json.dumps(self.provenance, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise ExportError(f"{own}.provenance must be JSON-serialisable: {exc}") from exc
+        if self.input_camera is not None and not isinstance(self.input_camera, PinholeCamera):
+            raise ExportError(
+                f"{own}.input_camera must be a PinholeCamera or None, got "
+                f"{type(self.input_camera).__name__}"
+            )
 
     @property
     def n_verts(self) -> int:
@@ -341,6 +349,7 @@ class AnimatedResult:
     gs_sh0: np.ndarray  # float32 [N, 3] SH degree-0 (colour = 0.5 + SH_C0 * sh0)
     fps: float
     provenance: dict = field(default_factory=dict)
+    input_camera: PinholeCamera | None = None
 
     def __post_init__(self) -> None:
         static = ResultStatic(**{n: getattr(self, n) for n in _STATIC_FIELDS})

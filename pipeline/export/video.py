@@ -2,8 +2,11 @@
 
 The mp4 is H.264 (libx264), yuv420p, even width and height (odd sizes are padded by
 repeating the last row/column), with ``+faststart`` so the index sits at the front and a
-browser can start playing before the download ends. Images in are uint8 [.., H, W, 3] or
-float in [0, 1] (docs/conventions.md).
+browser can start playing before the download ends. Colours are converted with the BT.709
+matrix to limited ("MPEG", 16-235) range and the stream is tagged so (matrix, primaries
+and transfer BT.709, range limited), which is what browsers assume for untagged HD video;
+sRGB and BT.709 share their primaries, so the pixels are not otherwise changed. Images in
+are uint8 [.., H, W, 3] or float in [0, 1] (docs/conventions.md).
 """
 
 from __future__ import annotations
@@ -26,11 +29,13 @@ from pipeline.export.result import AnimatedResult, FrameStream
 log = logging.getLogger(__name__)
 
 
-def to_uint8(image: Any, name: str = "image") -> np.ndarray:
-    """float [0, 1] or uint8 [..., 3] -> uint8 (floats are clipped and rounded)."""
+def to_uint8(image: Any, name: str = "image", channels: tuple[int, ...] = (3,)) -> np.ndarray:
+    """float [0, 1] or uint8 [..., C] -> uint8 (floats are clipped and rounded); C must be
+    one of ``channels``."""
     a = image.detach().cpu().numpy() if hasattr(image, "detach") else np.asarray(image)
-    if a.ndim < 3 or a.shape[-1] != 3:
-        raise ExportError(f"{name} must have shape (..., H, W, 3), got {a.shape}")
+    if a.ndim < 3 or a.shape[-1] not in channels:
+        want = " or ".join(map(str, channels))
+        raise ExportError(f"{name} must have shape (..., H, W, {want}), got {a.shape}")
     if a.dtype == np.uint8:
         return a
     if not np.issubdtype(a.dtype, np.floating):
@@ -85,10 +90,11 @@ def write_mp4(
                     stream.height, stream.width = f.shape[:2]
                     stream.pix_fmt = "yuv420p"
                     stream.options = {"crf": str(crf), "preset": "medium"}
+                    _tag_bt709(stream.codec_context)
                     size = f.shape[:2]
                 elif f.shape[:2] != size:
                     raise ExportError(f"frames[{k}] is {f.shape[:2]}, earlier frames are {size}")
-                vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")
+                vf = _to_bt709_yuv(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), "rgb24"))
                 for packet in stream.encode(vf):
                     box.mux(packet)
                 n += 1
@@ -98,6 +104,31 @@ def write_mp4(
                 box.mux(packet)
     log.info("wrote %s: %d frames at %s fps", path, n, fps)
     return path
+
+
+def _tag_bt709(ctx: Any) -> None:
+    from av.video.reformatter import ColorPrimaries, ColorRange, Colorspace, ColorTrc
+
+    ctx.colorspace = Colorspace.ITU709
+    ctx.color_range = ColorRange.MPEG
+    ctx.color_primaries = ColorPrimaries.BT709
+    ctx.color_trc = ColorTrc.BT709
+
+
+def _to_bt709_yuv(frame: Any) -> Any:
+    """RGB -> limited-range BT.709 yuv420p (swscale's default matrix is BT.601)."""
+    from av.video.reformatter import ColorPrimaries, ColorRange, Colorspace, ColorTrc
+
+    out = frame.reformat(
+        format="yuv420p",
+        src_colorspace=Colorspace.ITU709,  # irrelevant for RGB input; explicit anyway
+        dst_colorspace=Colorspace.ITU709,
+        dst_color_range=ColorRange.MPEG,
+        dst_color_trc=ColorTrc.BT709,
+        dst_color_primaries=ColorPrimaries.BT709,
+    )
+    _tag_bt709(out)
+    return out
 
 
 def read_mp4(path: str | Path) -> tuple[np.ndarray, str, float]:
@@ -140,14 +171,15 @@ def side_by_side(a: np.ndarray, b: np.ndarray, gap: int = 0) -> np.ndarray:
 
 
 def png_bytes(image: np.ndarray) -> bytes:
-    """An [H, W, 3] image (uint8 or float [0, 1]) as PNG bytes."""
+    """An [H, W, 3] RGB or [H, W, 4] RGBA (straight alpha) image (uint8 or float [0, 1])
+    as PNG bytes."""
     from PIL import Image
 
-    img = to_uint8(image)
+    img = to_uint8(image, channels=(3, 4))
     if img.ndim != 3:
-        raise ExportError(f"image must have shape (H, W, 3), got {img.shape}")
+        raise ExportError(f"image must have shape (H, W, 3) or (H, W, 4), got {img.shape}")
     buf = io.BytesIO()
-    Image.fromarray(img, "RGB").save(buf, format="PNG")
+    Image.fromarray(img, "RGBA" if img.shape[-1] == 4 else "RGB").save(buf, format="PNG")
     return buf.getvalue()
 
 

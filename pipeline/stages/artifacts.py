@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from pipeline import fileio
-from pipeline.conventions import reference_camera
-from pipeline.conventions.cameras import OrbitCamera
+from pipeline.conventions import crop_camera, reference_camera
+from pipeline.conventions.cameras import OrbitCamera, PinholeCamera
 from pipeline.stages.errors import DynamicStageError
 from pipeline.structures import Gaussians, SurfaceGaussians, TriMesh, VideoFrames
 
@@ -65,6 +65,20 @@ class CropRecord:
     def to_working(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, dtype=np.float64)
         return (xy - np.array([self.crop_x0, self.crop_y0], dtype=np.float64)) * self.scale
+
+    def input_camera(self) -> PinholeCamera:
+        """The input video's camera in the pipeline's world: the reference pose with the
+        intrinsics that put the working frame back where it was cut from the source frame
+        (``source_width`` x ``source_height`` pixels; :func:`~pipeline.conventions.crop_camera`).
+        """
+        return crop_camera(
+            reference_camera(self.resolution),
+            self.crop_x0,
+            self.crop_y0,
+            self.scale,
+            self.source_width,
+            self.source_height,
+        )
 
 
 MASK_PREVIEW_NAME = "mask_preview.png"

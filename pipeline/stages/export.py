@@ -6,7 +6,10 @@ builds one :class:`~pipeline.export.AnimatedResult` and writes, into ``<job>/exp
 - ``result.usdc``: the animated mesh + Gaussian splats + face binding + provenance, streamed
   frame by frame and validated (UsdValidation + our checks); a failed check fails the stage.
 - ``result_thumbnail.png`` + ``result.usdz`` (``export.usdz``): the usdc packaged with its
-  poster as thumbnail.
+  poster as thumbnail; beside it ``result_arkit.usdz``, the ARKit-safe package (mesh,
+  material, animation, input camera; no splat prim) for Apple Quick Look.
+- ``result_splats.ply`` / ``result_splats.spz``: frame 0's Gaussians as a 3DGS PLY and
+  as SPZ, for splat viewers (every frame: ``dm4d export --format splat-ply|spz``).
 - ``result.glb`` (``export.glb``): the mesh animation as morph targets with vertex colours.
 - ``frames/frame_%04d.obj|ply`` (``export.mesh_sequence``).
 - ``preview.mp4`` (``export.preview``): H.264; first the reference view rendered from the
@@ -43,12 +46,18 @@ import numpy as np
 import torch
 
 from pipeline.config import STAGES, ExportConfig, PipelineConfig
-from pipeline.conventions.cameras import DEFAULT_DISTANCE, DEFAULT_FOV_Y_DEG, OrbitCamera
+from pipeline.conventions.cameras import (
+    DEFAULT_DISTANCE,
+    DEFAULT_FOV_Y_DEG,
+    OrbitCamera,
+    PinholeCamera,
+)
 from pipeline.export import (
     AnimatedResult,
     ExportError,
     FrameStream,
     ResultFrame,
+    camera_summary,
     frame_gaussians,
     png_bytes,
     rgb_to_sh0,
@@ -58,8 +67,11 @@ from pipeline.export import (
     write_mesh_sequence,
     write_mp4,
     write_png,
+    write_splat_ply,
+    write_splat_spz,
     write_usd,
     write_usdz,
+    write_usdz_arkit,
 )
 from pipeline.geometry.binding import bake_vertex_colors
 from pipeline.losses.image import psnr
@@ -75,6 +87,9 @@ log = logging.getLogger(__name__)
 
 USDC_NAME = "result.usdc"
 USDZ_NAME = "result.usdz"
+ARKIT_USDZ_NAME = "result_arkit.usdz"
+SPLAT_PLY_NAME = "result_splats.ply"
+SPLAT_SPZ_NAME = "result_splats.spz"
 GLB_NAME = "result.glb"
 PREVIEW_NAME = "preview.mp4"
 POSTER_NAME = "poster.png"
@@ -145,8 +160,11 @@ def provenance(config: PipelineConfig, ctx: StageContext, input_path: Path) -> d
     }
 
 
-def build_result(dyn: DynamicResult, prov: dict[str, Any]) -> AnimatedResult:
-    """The in-memory result of the dynamic stage's output, Gaussians sorted by face."""
+def build_result(
+    dyn: DynamicResult, prov: dict[str, Any], input_camera: PinholeCamera | None = None
+) -> AnimatedResult:
+    """The in-memory result of the dynamic stage's output, Gaussians sorted by face;
+    ``input_camera`` is the input video's camera (``CropRecord.input_camera()``)."""
     mesh, sg = dyn.rest_mesh, dyn.gaussians
     faces = _np(mesh.faces).astype(np.int64)
     V = int(mesh.verts.shape[0])
@@ -174,6 +192,7 @@ def build_result(dyn: DynamicResult, prov: dict[str, Any]) -> AnimatedResult:
             gs_sh0=rgb_to_sh0(gs_colors),
             fps=float(dyn.fps),
             provenance=prov,
+            input_camera=input_camera,
         )
     except ExportError as exc:
         raise ExportFailed(f"the dynamic stage's output is not a valid result: {exc}") from exc
@@ -230,11 +249,13 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> ExportResu
     t_start = time.perf_counter()
     out = ctx.stage_dir
     dyn = inputs.dynamic
-    result = build_result(dyn, provenance(config, ctx, inputs.input_path))
+    prov = provenance(config, ctx, inputs.input_path)
+    result = build_result(dyn, prov, inputs.preprocess.record.input_camera())
     T = result.n_frames
     n_turn = cfg.turntable_frames if cfg.preview else 0
     n_ref = T if cfg.preview else 0
-    total = T + n_ref + n_turn + 1 + int(cfg.glb) + int(cfg.usdz) + int(cfg.mesh_sequence != "off")
+    n_files = 2 + int(cfg.glb) + 2 * int(cfg.usdz) + int(cfg.mesh_sequence != "off")
+    total = T + n_ref + n_turn + 1 + n_files
     prog = _Progress(ctx, total)
     seconds: dict[str, float] = {}
     res = cfg.preview_resolution
@@ -269,15 +290,24 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> ExportResu
     seconds["usdc"] = time.perf_counter() - t0
     ctx.log(f"wrote {USDC_NAME}: {T} frames, {written.size_bytes / 1e6:.1f} MB")
 
-    usdz = None
-    if cfg.usdz:
+    def timed(key: str, write: Any, *args: Any) -> Path:
+        """Write one file: time it, report progress, fail the stage on an ExportError."""
         t0 = time.perf_counter()
         try:
-            usdz = write_usdz(written.path, out / USDZ_NAME)
+            path = write(*args)
         except ExportError as exc:
             raise ExportFailed(str(exc)) from exc
-        seconds["usdz"] = time.perf_counter() - t0
+        seconds[key] = seconds.get(key, 0.0) + time.perf_counter() - t0
         prog.tick()
+        return path
+
+    usdz = arkit = None
+    if cfg.usdz:
+        usdz = timed("usdz", write_usdz, written.path, out / USDZ_NAME)
+        arkit = timed("usdz_arkit", write_usdz_arkit, written.path, out / ARKIT_USDZ_NAME)
+    frame0 = (result.static, result.frame(0))
+    splat_ply = timed("splats", write_splat_ply, *frame0, out / SPLAT_PLY_NAME)
+    splat_spz = timed("splats", write_splat_spz, *frame0, out / SPLAT_SPZ_NAME)
     glb = None
     if cfg.glb:
         t0 = time.perf_counter()
@@ -322,11 +352,12 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> ExportResu
     problems = written.warnings
     files = {
         p.name: p.stat().st_size
-        for p in (written.path, written.thumbnail, usdz, glb, preview, poster)
+        for p in (written.path, written.thumbnail, usdz, arkit, glb, preview, poster)
         if p is not None
     }
     if seq:
         files[FRAMES_DIR] = int(sum(p.stat().st_size for p in seq))
+    files.update({p.name: p.stat().st_size for p in (splat_ply, splat_spz)})
     dev = _binding_deviation(result)
     seconds["total"] = time.perf_counter() - t_start
     metrics: dict[str, Any] = {
@@ -350,6 +381,7 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> ExportResu
             "ref_psnr_mean": round(float(np.mean(ref_psnrs)), 3) if ref_psnrs else None,
         },
         "gs_means_binding_max_dev": dev,
+        "input_camera": camera_summary(result.input_camera) if result.input_camera else None,
         "stages": {
             "preprocess": {
                 "frames": int(inputs.preprocess.frames.n_frames),
@@ -375,6 +407,7 @@ def _remove_stale(out: Path, cfg: ExportConfig) -> None:
     """Files of an earlier run with other settings must not pass for this run's output."""
     for name, wanted in (
         (USDZ_NAME, cfg.usdz),
+        (ARKIT_USDZ_NAME, cfg.usdz),
         (GLB_NAME, cfg.glb),
         (PREVIEW_NAME, cfg.preview),
     ):

@@ -2,7 +2,7 @@
 
 Z-buffer, perspective-correct interpolation of vertex colours and vertex normals, Lambert
 + ambient shading from a light fixed to the camera, and anti-aliasing by supersampling
-(``ss`` x ``ss`` samples per pixel, box filter), for any ``OrbitCamera``.
+(``ss`` x ``ss`` samples per pixel, box filter), for any ``OrbitCamera`` or ``PinholeCamera``.
 
 Conventions: pixel centres at integer + 0.5 (a sample of a supersampled pixel (i, j) sits
 at (j + (b + 0.5) / ss, i + (a + 0.5) / ss)); a sample on a triangle edge counts as inside;
@@ -27,7 +27,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from pipeline.conventions import OrbitCamera
+from pipeline.conventions import OrbitCamera, PinholeCamera
 from pipeline.geometry.mesh_ops import vertex_normals
 from pipeline.synthetic.errors import SyntheticError
 
@@ -82,15 +82,17 @@ def _check_inputs(verts, faces, camera, supersample):
         raise SyntheticError(
             f"faces index vertices outside [0, {v.shape[0]}): min {f.min()}, max {f.max()}"
         )
-    if not isinstance(camera, OrbitCamera):
-        raise SyntheticError(f"camera must be an OrbitCamera, got {type(camera).__name__}")
+    if not isinstance(camera, OrbitCamera | PinholeCamera):
+        raise SyntheticError(
+            f"camera must be an OrbitCamera or a PinholeCamera, got {type(camera).__name__}"
+        )
     if isinstance(supersample, bool) or not isinstance(supersample, int) or supersample < 1:
         raise SyntheticError(f"supersample must be a positive int, got {supersample!r}")
     return v, f
 
 
 def project_to_samples(
-    verts: Float[np.ndarray, "V 3"], camera: OrbitCamera, supersample: int
+    verts: Float[np.ndarray, "V 3"], camera: OrbitCamera | PinholeCamera, supersample: int
 ) -> tuple[Float[np.ndarray, "V 2"], Float[np.ndarray, " V"]]:
     """World vertices -> (xy [V, 2] in supersampled pixel units, camera depth z [V])."""
     M = camera.viewmat
@@ -146,7 +148,10 @@ def _rasterize_kernel(xy, z, faces, width, height, near):  # pragma: no cover - 
 
 
 def rasterize(
-    verts: Verts, faces: Faces, camera: OrbitCamera, supersample: int = DEFAULT_SUPERSAMPLE
+    verts: Verts,
+    faces: Faces,
+    camera: OrbitCamera | PinholeCamera,
+    supersample: int = DEFAULT_SUPERSAMPLE,
 ) -> Fragments:
     """Z-buffer rasterization of a triangle mesh at (H*ss, W*ss) samples (Numba)."""
     v, f = _check_inputs(verts, faces, camera, supersample)
@@ -163,7 +168,10 @@ def rasterize(
 
 
 def rasterize_reference(
-    verts: Verts, faces: Faces, camera: OrbitCamera, supersample: int = DEFAULT_SUPERSAMPLE
+    verts: Verts,
+    faces: Faces,
+    camera: OrbitCamera | PinholeCamera,
+    supersample: int = DEFAULT_SUPERSAMPLE,
 ) -> Fragments:
     """Slow twin of ``rasterize``: every sample against every face, same arithmetic.
 
@@ -204,7 +212,7 @@ def shade(
     verts: Verts,
     faces: Faces,
     colors: Colors,
-    camera: OrbitCamera,
+    camera: OrbitCamera | PinholeCamera,
     *,
     supersample: int = DEFAULT_SUPERSAMPLE,
     light_dir_cam: tuple[float, float, float] = DEFAULT_LIGHT_CAM,
@@ -269,7 +277,7 @@ def render_mesh(
     verts: Verts,
     faces: Faces,
     colors: Colors,
-    camera: OrbitCamera,
+    camera: OrbitCamera | PinholeCamera,
     *,
     supersample: int = DEFAULT_SUPERSAMPLE,
     light_dir_cam: tuple[float, float, float] = DEFAULT_LIGHT_CAM,

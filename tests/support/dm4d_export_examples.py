@@ -133,3 +133,24 @@ def synthetic_result(**kwargs) -> AnimatedResult:
     """:func:`synthetic_stream`, stacked in memory."""
     s = synthetic_stream(**kwargs)
     return AnimatedResult.from_frames(s.static, s.frames)
+
+
+# an off-centre crop of a non-square frame (it even leaves the frame at the top)
+OFF_CENTRE_CROP = dict(crop_x0=37.0, crop_y0=-9.0, scale=64 / 83, width=160, height=90)
+
+
+def off_centre_camera():
+    """The input camera of :data:`OFF_CENTRE_CROP` of a 64 px reference view."""
+    from pipeline.conventions import crop_camera, reference_camera
+
+    return crop_camera(reference_camera(64), **OFF_CENTRE_CROP)  # type: ignore[arg-type]
+
+
+def project(cam, pts: np.ndarray) -> np.ndarray:
+    """Pixels of world points [n, 3] (float64) through ``cam``; all must be in front."""
+    import torch
+
+    uv, z = cam.project(torch.from_numpy(np.asarray(pts, dtype=np.float64)))
+    if not bool((z > 0).all()):
+        raise ValueError("points behind the camera")
+    return uv.numpy()

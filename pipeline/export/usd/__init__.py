@@ -9,7 +9,8 @@ One module per job; every public name is re-exported here, so callers import fro
   and :func:`splat_extent`.
 - :mod:`~pipeline.export.usd.write`: :func:`write_usd` (frames streamed into
   ``<stem>.partial<suffix>``, saved every ``save_every`` frames, validated, then renamed)
-  and :func:`write_usdz`.
+  and :func:`write_usdz`, :func:`write_usdz_arkit` (the ARKit-safe package without splats).
+- :mod:`~pipeline.export.usd.camera`: the input camera as a ``UsdGeom.Camera`` and back.
 - :mod:`~pipeline.export.usd.validate`: :func:`validate_usd`, OpenUSD's validators plus our
   layout checks, which live in :mod:`~pipeline.export.usd.checks` (one function per part of
   the layout: root-layer metadata, mesh, binding, splats, time samples, frames, guide points).
@@ -17,6 +18,7 @@ One module per job; every public name is re-exported here, so callers import fro
   :func:`usd_frame_count` and :func:`describe_usd` (a summary without the splat arrays).
 """
 
+from pipeline.export.usd.camera import read_input_camera, write_input_camera
 from pipeline.export.usd.layout import (
     ATTR_BARYCENTRICS,
     ATTR_FACE_INDEX,
@@ -37,9 +39,21 @@ from pipeline.export.usd.layout import (
     quats_to_vt,
     splat_extent,
 )
-from pipeline.export.usd.read import describe_usd, open_usd, read_usd, usd_frame_count
+from pipeline.export.usd.read import (
+    camera_summary,
+    describe_usd,
+    open_usd,
+    read_usd,
+    usd_frame_count,
+)
 from pipeline.export.usd.validate import validate_usd
-from pipeline.export.usd.write import WrittenUsd, write_usd, write_usdz
+from pipeline.export.usd.write import (
+    WrittenUsd,
+    arkit_problems,
+    write_usd,
+    write_usdz,
+    write_usdz_arkit,
+)
 
 __all__ = [
     "ATTR_BARYCENTRICS",
@@ -58,14 +72,19 @@ __all__ = [
     "ROOT_PATH",
     "USD_SUFFIXES",
     "WrittenUsd",
+    "arkit_problems",
+    "camera_summary",
     "describe_usd",
     "open_usd",
     "quats_from_vt",
     "quats_to_vt",
+    "read_input_camera",
     "read_usd",
     "splat_extent",
     "usd_frame_count",
     "validate_usd",
+    "write_input_camera",
     "write_usd",
     "write_usdz",
+    "write_usdz_arkit",
 ]

@@ -53,6 +53,7 @@ def _check_stage(stage: Any, c: _Checks, check_binding: bool) -> None:
     from pxr import UsdGeom, UsdVol
 
     _check_root(stage, c)
+    _check_camera(stage, c)
     mesh_prim = stage.GetPrimAtPath(layout.MESH_PATH)
     gs_prim = stage.GetPrimAtPath(layout.GAUSSIANS_PATH)
     if not mesh_prim or not mesh_prim.IsA(UsdGeom.Mesh):
@@ -110,6 +111,17 @@ def _check_root(stage: Any, c: _Checks) -> None:
             json.loads(layer_data["provenanceJson"])
         except (TypeError, ValueError) as exc:
             c.error("provenance", f"provenanceJson is not valid JSON: {exc}")
+
+
+def _check_camera(stage: Any, c: _Checks) -> None:
+    """The optional input camera must be a readable pinhole camera with an image size."""
+    from pipeline.export.errors import ExportError
+    from pipeline.export.usd.camera import read_input_camera
+
+    try:
+        read_input_camera(stage)
+    except ExportError as exc:
+        c.error("inputCamera", str(exc), layout.INPUT_CAMERA_PATH)
 
 
 def _check_mesh(mesh: Any, c: _Checks) -> tuple[np.ndarray, int] | None:

@@ -14,6 +14,13 @@ Layout (docs/results.md has the full table):
   orientations, scales, extent; static opacities and SH (degree 0); the binding as custom
   ``dm4d:binding:*`` attributes and the ``dm4d:binding:mesh`` relationship.
 - ``/Result/GaussianCentres`` (Points, purpose guide), only when asked for.
+- ``/Result/Materials/VertexColor`` (Material): a UsdPreviewSurface whose diffuseColor is
+  a ``UsdPrimvarReader_float3`` of ``displayColor``, bound to the mesh.
+- ``/Result/InputCamera`` (Camera): the input video's camera, when the result knows it
+  (:mod:`pipeline.export.usd.camera`).
+
+Every time-sampled attribute also has frame 0 as its default value, so ``Get()`` at the
+default time code gives the first frame.
 
 Quaternions are wxyz everywhere in dm4d; the one conversion to USD's numpy layout
 (``Vt.QuatfArray.FromNumpy`` takes xyzw) lives in :func:`quats_to_vt` / :func:`quats_from_vt`.
@@ -34,6 +41,13 @@ ROOT_PATH = "/Result"
 MESH_PATH = "/Result/Mesh"
 GAUSSIANS_PATH = "/Result/Gaussians"
 GUIDE_PATH = "/Result/GaussianCentres"
+MATERIALS_PATH = "/Result/Materials"
+MATERIAL_PATH = "/Result/Materials/VertexColor"
+SURFACE_SHADER_PATH = "/Result/Materials/VertexColor/PreviewSurface"
+COLOR_READER_PATH = "/Result/Materials/VertexColor/DisplayColor"
+INPUT_CAMERA_PATH = "/Result/InputCamera"
+ATTR_IMAGE_WIDTH = "dm4d:imageWidth"
+ATTR_IMAGE_HEIGHT = "dm4d:imageHeight"
 PRIMVAR_OFFSET = "gs:gaussianOffset"
 PRIMVAR_COUNT = "gs:gaussianCount"
 ATTR_FACE_INDEX = "dm4d:binding:faceIndex"

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.conventions.cameras import PinholeCamera
 from pipeline.export.errors import ExportError
 from pipeline.export.result import (
     AnimatedResult,
@@ -19,6 +20,7 @@ from pipeline.export.result import (
     linear_to_srgb,
 )
 from pipeline.export.usd import layout
+from pipeline.export.usd.camera import read_input_camera
 from pipeline.export.usd.layout import _get_array, quats_from_vt
 
 
@@ -81,6 +83,7 @@ def _read_static(stage: Any, path: Path) -> tuple[ResultStatic, int]:
         gs_sh0=need(gs.GetRadianceSphericalHarmonicsCoefficientsAttr(), "SH coefficients"),
         fps=float(stage.GetTimeCodesPerSecond()),
         provenance=provenance,
+        input_camera=read_input_camera(stage),
     )
     return static, len(mesh.GetPointsAttr().GetTimeSamples())
 
@@ -181,6 +184,10 @@ def describe_usd(path: str | Path) -> dict[str, Any]:
         mesh_bounds = union(mesh.GetExtentAttr())
         splat_bounds = union(gs.GetExtentAttr())
         deg = gs.GetRadianceSphericalHarmonicsDegreeAttr().Get()
+        try:
+            camera = read_input_camera(stage)
+        except ExportError:  # validate_usd reports it; the summary goes on without it
+            camera = None
     except Tf.ErrorException as exc:
         raise ExportError(f"reading {path} failed: {str(exc).strip()[:300]}") from exc
     data = dict(stage.GetRootLayer().customLayerData.get(layout.LAYER_DATA_KEY, {}) or {})
@@ -219,6 +226,36 @@ def describe_usd(path: str | Path) -> dict[str, Any]:
         "format_version": data.get("formatVersion"),
         "face_frame": data.get("faceFrame"),
         "guide_points": bool(stage.GetPrimAtPath(layout.GUIDE_PATH)),
+        "material": str(_bound_material(mesh_prim) or "") or None,
+        "input_camera": None if camera is None else camera_summary(camera),
         "thumbnail": thumb,
         "provenance": prov,
+    }
+
+
+def _bound_material(prim: Any) -> Any:
+    from pxr import UsdShade
+
+    material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+    return material.GetPath() if material else None
+
+
+def camera_summary(cam: PinholeCamera) -> dict[str, Any]:
+    """What ``dm4d inspect`` shows of a camera: size, intrinsics, fields of view, centre
+    and viewing direction in world coordinates, and the full matrices."""
+    fx, fy = float(cam.K[0, 0]), float(cam.K[1, 1])
+    c2w = cam.c2w
+    return {
+        "width": cam.width,
+        "height": cam.height,
+        "fx": fx,
+        "fy": fy,
+        "cx": float(cam.K[0, 2]),
+        "cy": float(cam.K[1, 2]),
+        "fov_x_deg": float(np.degrees(2 * np.arctan(0.5 * cam.width / fx))),
+        "fov_y_deg": float(np.degrees(2 * np.arctan(0.5 * cam.height / fy))),
+        "position": [float(x) for x in c2w[:3, 3]],
+        "forward": [float(x) for x in c2w[:3, 2]],
+        "K": cam.K.tolist(),
+        "viewmat": cam.viewmat.tolist(),
     }

@@ -31,6 +31,7 @@ from pipeline.export.result import (
     srgb_to_linear,
 )
 from pipeline.export.usd import layout
+from pipeline.export.usd.camera import write_input_camera
 from pipeline.export.usd.layout import (
     _float_array,
     _ints,
@@ -124,6 +125,9 @@ class _Writer:
         self.points = mesh.CreatePointsAttr()
         self.normals = mesh.CreateNormalsAttr()
         self.mesh_extent = mesh.CreateExtentAttr()
+        _vertex_color_material(stage, mesh)
+        if static.input_camera is not None:
+            write_input_camera(stage, static.input_camera)
 
         # Gaussians
         gs = UsdVol.ParticleField3DGaussianSplat.Define(stage, layout.GAUSSIANS_PATH)
@@ -192,21 +196,49 @@ class _Writer:
     def add(self, t: int, frame: ResultFrame) -> None:
         v = frame.verts
         n = vertex_normals(torch.from_numpy(v), self.faces_t).numpy()
-        self.points.Set(_vec3(v), t)
-        self.normals.Set(_vec3(n), t)
-        self.mesh_extent.Set(_vec3(bounds(v)), t)
         p = frame.gs_positions
-        self.gs_positions.Set(_vec3(p), t)
-        self.gs_orientations.Set(quats_to_vt(frame.gs_quats_wxyz), t)
-        self.gs_scales.Set(_vec3(frame.gs_scales), t)
-        self.gs_extent.Set(_vec3(splat_extent(p, frame.gs_scales)), t)
+        values = [
+            (self.points, _vec3(v)),
+            (self.normals, _vec3(n)),
+            (self.mesh_extent, _vec3(bounds(v))),
+            (self.gs_positions, _vec3(p)),
+            (self.gs_orientations, quats_to_vt(frame.gs_quats_wxyz)),
+            (self.gs_scales, _vec3(frame.gs_scales)),
+            (self.gs_extent, _vec3(splat_extent(p, frame.gs_scales))),
+        ]
         if self.guide is not None:
-            self.guide[0].Set(_vec3(p), t)
-            self.guide[1].Set(_vec3(bounds(p)), t)
+            values += [(self.guide[0], _vec3(p)), (self.guide[1], _vec3(bounds(p)))]
+        for attr, value in values:
+            attr.Set(value, t)
+            if t == 0:  # frame 0 is also the default value (Get() without a time code)
+                attr.Set(value)
 
     def finish(self, n_frames: int) -> None:
         self.stage.SetEndTimeCode(n_frames - 1)
         self.stage.Save()
+
+
+def _vertex_color_material(stage: Any, mesh: Any) -> None:
+    """A UsdPreviewSurface reading the ``displayColor`` primvar, bound to ``mesh``:
+    renderers that ignore displayColor (most path tracers, Quick Look) still show the
+    baked colours."""
+    from pxr import Sdf, UsdGeom, UsdShade
+
+    UsdGeom.Scope.Define(stage, layout.MATERIALS_PATH)
+    material = UsdShade.Material.Define(stage, layout.MATERIAL_PATH)
+    reader = UsdShade.Shader.Define(stage, layout.COLOR_READER_PATH)
+    reader.CreateIdAttr("UsdPrimvarReader_float3")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("displayColor")
+    reader.CreateInput("fallback", Sdf.ValueTypeNames.Float3).Set((0.18, 0.18, 0.18))
+    color = reader.CreateOutput("result", Sdf.ValueTypeNames.Float3)
+    surface = UsdShade.Shader.Define(stage, layout.SURFACE_SHADER_PATH)
+    surface.CreateIdAttr("UsdPreviewSurface")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(color)
+    surface.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(1.0)
+    surface.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(0.0)
+    out = surface.CreateOutput("surface", Sdf.ValueTypeNames.Token)
+    material.CreateSurfaceOutput().ConnectToSource(out)
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
 
 
 def write_usd(
@@ -306,3 +338,86 @@ def write_usdz(usdc_path: str | Path, usdz_path: str | Path | None = None) -> Pa
             raise ExportError(f"{partial} failed validation: " + "; ".join(map(str, problems)))
     _reload_if_open(dst)
     return dst
+
+
+ARKIT_DROPPED = (layout.GAUSSIANS_PATH, layout.GUIDE_PATH)  # prim types ARKit refuses
+
+
+def write_usdz_arkit(usdc_path: str | Path, usdz_path: str | Path | None = None) -> Path:
+    """An ARKit-safe package of a written ``.usdc`` (Apple Quick Look, RealityKit): the
+    mesh animation, its material, the input camera and the thumbnail, without the splat
+    prim (``ParticleField3DGaussianSplat`` is no ARKit type) and without the guide points
+    and per-face splat runs that would point into it.
+
+    Default path ``<stem>_arkit.usdz``. The stage is flattened into one crate layer,
+    packaged with ``UsdUtils.CreateNewARKitUsdzPackage``, checked with the usdz validators
+    of UsdValidation (and with ``UsdUtils.ComplianceChecker(arkit=True)`` where the installed
+    usd-core still has it: see :func:`arkit_problems`), then renamed into place.
+    """
+    from pxr import Sdf, Usd, UsdUtils
+
+    src = Path(usdc_path)
+    if not src.is_file():
+        raise ExportError(f"usdc_path must be an existing file, got {src}")
+    dst = Path(usdz_path) if usdz_path is not None else src.with_name(f"{src.stem}_arkit.usdz")
+    if dst.suffix != ".usdz":
+        raise ExportError(f"usdz_path must end in .usdz, got {dst}")
+    # the flattened copy sits beside the source so the thumbnail's relative path still
+    # resolves; a .partial name keeps it out of artifact listings
+    flat = src.with_name(f"{dst.stem}.partial.usdc")
+    stage = Usd.Stage.Open(str(src))
+    if stage is None:
+        raise ExportError(f"USD could not open {src}")
+    layer = stage.Flatten(addSourceFileComment=False)
+    flat_stage = Usd.Stage.Open(layer)
+    for path in ARKIT_DROPPED:
+        if flat_stage.GetPrimAtPath(path):
+            flat_stage.RemovePrim(path)
+    mesh = flat_stage.GetPrimAtPath(layout.MESH_PATH)
+    for name in (layout.PRIMVAR_OFFSET, layout.PRIMVAR_COUNT):
+        mesh.RemoveProperty(f"primvars:{name}")
+    _relative_thumbnail(flat_stage, src)
+    try:
+        if not layer.Export(str(flat)):
+            raise ExportError(f"could not write {flat}")
+        with fileio.atomic_path(dst, keep_on_error=True) as partial:
+            if not UsdUtils.CreateNewARKitUsdzPackage(Sdf.AssetPath(str(flat)), str(partial)):
+                raise ExportError(f"UsdUtils.CreateNewARKitUsdzPackage failed for {src}")
+            problems = [p for p in _usd_validators(partial, package=True) if p.severity == "error"]
+            arkit = arkit_problems(partial)
+            if problems or arkit:
+                found = [str(p) for p in problems] + list(arkit or [])
+                raise ExportError(f"{partial} failed validation: " + "; ".join(found))
+    finally:
+        flat.unlink(missing_ok=True)
+    _reload_if_open(dst)
+    return dst
+
+
+def _relative_thumbnail(stage: Any, src: Path) -> None:
+    """Flattening anchors asset paths to absolute ones; the package needs the relative."""
+    from pxr import Sdf, UsdMedia
+
+    root = stage.GetPrimAtPath(layout.ROOT_PATH)
+    api = UsdMedia.AssetPreviewsAPI(root)
+    thumbs = api.GetDefaultThumbnails() if api else None
+    if thumbs is not None and thumbs.defaultImage.path:
+        name = Path(thumbs.defaultImage.path).name
+        if (src.parent / name).is_file():
+            api.SetDefaultThumbnails(
+                UsdMedia.AssetPreviewsAPI.Thumbnails(Sdf.AssetPath(f"./{name}"))
+            )
+
+
+def arkit_problems(path: str | Path) -> list[str] | None:
+    """Errors and failed checks of ``UsdUtils.ComplianceChecker(arkit=True)`` on ``path``,
+    or None when the installed usd-core no longer ships the checker (it is gone in 26.x;
+    24.11 has it: docs/results.md says how to run it there)."""
+    from pxr import UsdUtils
+
+    checker_cls = getattr(UsdUtils, "ComplianceChecker", None)
+    if checker_cls is None:
+        return None
+    checker = checker_cls(arkit=True, skipARKitRootLayerCheck=False, rootPackageOnly=False)
+    checker.CheckCompliance(str(path))
+    return [str(e) for e in checker.GetErrors()] + [str(e) for e in checker.GetFailedChecks()]

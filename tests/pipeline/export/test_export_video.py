@@ -112,3 +112,35 @@ def test_turntable_with_the_real_renderer():
     assert (f[:3, :3] > 250).all() and (f[-3:, -3:] > 250).all()
     covered = (f < 245).any(-1).mean()
     assert 0.15 < covered < 0.8
+
+
+def test_mp4_is_bt709_limited_range_tagged_and_encoded(tmp_path):
+    """Tags on the stream (what ffprobe reports as color_range=tv, bt709 x 3) and pixels
+    encoded with the BT.709 matrix: decoding them as BT.709 gives the colours back, as
+    BT.601 (what an untagged decoder would pick for SD) visibly does not."""
+    colors = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255], [200, 120, 40], [30, 160, 220],
+                       [128, 128, 128], [250, 250, 250], [10, 10, 10]], np.uint8)  # fmt: skip
+    img = np.repeat(np.repeat(colors[None], 32, 0), 32, 1).reshape(32, 8 * 32, 3)
+    path = write_mp4(np.stack([img] * 3), tmp_path / "c.mp4", 10.0, crf=0)
+    with av.open(str(path)) as box:
+        stream = box.streams.video[0]
+        cc = stream.codec_context
+        tags = (cc.color_range, cc.colorspace, cc.color_primaries, cc.color_trc)
+        frame = next(box.decode(stream))
+        as709 = frame.reformat(format="rgb24", src_colorspace="itu709",
+                               src_color_range="MPEG").to_ndarray()  # fmt: skip
+        as601 = frame.reformat(format="rgb24", src_colorspace="itu601",
+                               src_color_range="MPEG").to_ndarray()  # fmt: skip
+    assert tags == (1, 1, 1, 1)  # MPEG (limited) range; BT.709 matrix, primaries, transfer
+    centre = lambda a: a[16::32, 16::32][0].astype(int)  # noqa: E731
+    assert np.abs(centre(as709) - colors).max() <= 3
+    assert np.abs(centre(as601) - colors).max() >= 15
+    # luma code values: Y = 16 + 219 (0.2126 R + 0.7152 G + 0.0722 B) / 255 (BT.709,
+    # limited range); BT.601's weights would put pure red at 82, not 63
+    assert frame.format.name == "yuv420p"
+    y = centre(frame.to_ndarray()[:32, :, None])[:, 0]  # the luma plane's patch centres
+    want = 16 + 219 * (colors @ np.array([0.2126, 0.7152, 0.0722])) / 255
+    assert np.abs(y - want).max() <= 1.0, (y, want)
+    # read_mp4 decodes by the tags
+    frames, _, _ = read_mp4(path)
+    assert np.abs(centre(frames[0]) - colors).max() <= 3

@@ -74,6 +74,26 @@ def test_files_and_metrics(job, dyn):
     assert set(manifest["input_hashes"]) == {"input", "preprocess", "refine", "dynamic"}
 
 
+def test_new_formats_input_camera_arkit_splats(job, dyn):
+    """The export folder also holds the ARKit usdz and frame 0's splats (PLY, SPZ), listed
+    in metrics; the result carries the preprocess crop's input camera."""
+    import gsply
+
+    from pipeline.export import read_usd
+
+    out = job / "export"
+    m = export.load(out).metrics
+    for name in ("result_arkit.usdz", "result_splats.ply", "result_splats.spz"):
+        assert m["files"][name] == (out / name).stat().st_size > 0
+    r = read_usd(out / "result.usdc")
+    rec = preprocess.load(job / "preprocess").record
+    np.testing.assert_allclose(r.input_camera.K, rec.input_camera().K, rtol=1e-6)
+    assert (r.input_camera.width, r.input_camera.height) == (rec.source_width, rec.source_height)
+    d = gsply.plyread(str(out / "result_splats.ply"))
+    np.testing.assert_array_equal(d.means, r.gs_positions[0])
+    np.testing.assert_allclose(np.exp(d.scales), r.gs_scales[0], rtol=1e-6)
+
+
 def test_usd_mesh_samples_are_the_dynamic_vertices(stage, dyn):
     mesh, _ = _mesh_and_splats(stage)
     T = dyn.verts.shape[0]
@@ -221,6 +241,9 @@ def test_rerun_is_skipped_and_interrupt_restarts(job, tmp_path, export_job_helpe
     run_stage(copy, "export", cfg.with_overrides(lean))
     res = export.load(copy / "export")
     assert res.glb is None and not (copy / "export" / "result.glb").exists()
+    no_usdz = cfg.with_overrides([*lean, "export.usdz=false"])
+    run_stage(copy, "export", no_usdz)
+    assert not (copy / "export" / "result_arkit.usdz").exists()
     assert [p.name for p in res.mesh_sequence] == [f"frame_{t:04d}.ply" for t in range(4)]
     assert res.metrics["files"]["frames"] == sum(p.stat().st_size for p in res.mesh_sequence)
 

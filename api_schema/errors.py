@@ -29,6 +29,10 @@ class ErrorCode(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
     artifact_not_found = "artifact_not_found"
     invalid_artifact_name = "invalid_artifact_name"
     method_not_allowed = "method_not_allowed"
+    output_not_found = "output_not_found"
+    artifact_expired = "artifact_expired"
+    invalid_signature = "invalid_signature"
+    signature_expired = "signature_expired"
     # upload content
     upload_too_large = "upload_too_large"
     archive_too_large = "archive_too_large"
@@ -40,11 +44,13 @@ class ErrorCode(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
     video_too_long = "video_too_long"
     frame_too_large = "frame_too_large"
     prompt_outside_frame = "prompt_outside_frame"
+    webhook_not_allowed = "webhook_not_allowed"
     # state conflicts and limits
     job_not_cancelable = "job_not_cancelable"
     job_not_retryable = "job_not_retryable"
     job_active = "job_active"
     idempotency_in_progress = "idempotency_in_progress"
+    idempotency_conflict = "idempotency_conflict"
     too_many_jobs = "too_many_jobs"
     too_many_auth_failures = "too_many_auth_failures"
     range_not_satisfiable = "range_not_satisfiable"
@@ -66,11 +72,16 @@ ERROR_STATUS: dict[ErrorCode, int] = {
     ErrorCode.not_found: 404,
     ErrorCode.job_not_found: 404,
     ErrorCode.artifact_not_found: 404,
+    ErrorCode.output_not_found: 404,
+    ErrorCode.artifact_expired: 410,
+    ErrorCode.invalid_signature: 403,
+    ErrorCode.signature_expired: 403,
     ErrorCode.method_not_allowed: 405,
     ErrorCode.job_not_cancelable: 409,
     ErrorCode.job_not_retryable: 409,
     ErrorCode.job_active: 409,
     ErrorCode.idempotency_in_progress: 409,
+    ErrorCode.idempotency_conflict: 409,
     ErrorCode.upload_too_large: 413,
     ErrorCode.archive_too_large: 413,
     ErrorCode.archive_too_many_members: 413,
@@ -86,6 +97,7 @@ ERROR_STATUS: dict[ErrorCode, int] = {
     ErrorCode.video_too_long: 422,
     ErrorCode.frame_too_large: 422,
     ErrorCode.prompt_outside_frame: 422,
+    ErrorCode.webhook_not_allowed: 422,
     ErrorCode.too_many_jobs: 429,
     ErrorCode.too_many_auth_failures: 429,
     ErrorCode.internal_error: 500,

@@ -7,6 +7,7 @@ a job is never part of a public model.
 
 from __future__ import annotations
 
+import difflib
 import mimetypes
 import re
 from datetime import datetime
@@ -14,11 +15,13 @@ from enum import Enum
 from pathlib import PurePath
 from typing import Annotated, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator, model_validator
 
 from api_schema.errors import ErrorBody
 from api_schema.settings import config_option
 
+WebhookEvent = Literal["start", "stage", "completed"]
+WEBHOOK_EVENTS: tuple[WebhookEvent, ...] = get_args(WebhookEvent)
 MaskMethod = Literal["auto", "alpha", "prompt", "matting", "background", "temporal"]
 # Job options take JSON numbers for integers (no "64", true or 8.0): strict, field by field,
 # so a stored record's lists still load as the box's tuple.
@@ -106,6 +109,35 @@ class JobOptions(BaseModel):
         description="batch label for grouping/filtering",
     )
     name: str | None = Field(default=None, max_length=200, description="free-form label")
+    webhook: str | None = Field(
+        default=None,
+        max_length=2048,
+        pattern=r"^https?://[^\s]+$",
+        description="URL that gets a signed POST for each of webhook_events (Standard "
+        "Webhooks headers; private and loopback destinations only where the operator allows)",
+    )
+    webhook_events: list[WebhookEvent] | None = Field(
+        default=None,
+        min_length=1,
+        description="which events are sent: 'start' (the job runs), 'stage' (a stage "
+        "finished), 'completed' (a terminal state); default all three",
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _dotted_keys(cls, data: object) -> object:
+        """The pipeline's dotted keys (``refine.steps``, what ``dm4d run --set`` takes) are
+        accepted beside the field names (``refine_steps``)."""
+        if not isinstance(data, dict):
+            return data
+        by_key = {key: name for name, key in cls.config_keys().items()}
+        out: dict[str, object] = {}
+        for k, v in data.items():
+            name = by_key.get(k, k) if isinstance(k, str) else k
+            if name in out:
+                raise ValueError(f"option {name!r} is given twice (as {k!r} too)")
+            out[name] = v
+        return out
 
     @classmethod
     def config_keys(cls) -> dict[str, str]:
@@ -140,6 +172,20 @@ class JobOptions(BaseModel):
         if v is not None and not (v[2] > v[0] and v[3] > v[1]):
             raise ValueError("the box is empty: need x1 > x0 and y1 > y0")
         return v
+
+
+def option_names() -> list[str]:
+    """Every name a job option may be given by: field names and the pipeline's dotted keys."""
+    names = set(JobOptions.model_fields) | set(JobOptions.config_keys().values())
+    return sorted(names)
+
+
+def suggest_option(name: str) -> str | None:
+    """The known option name closest to an unknown ``name`` ("did you mean"), or None."""
+    close = difflib.get_close_matches(name, option_names(), n=1, cutoff=0.6)
+    if not close and "." in name:  # refine.step -> refine_steps via the field names
+        close = difflib.get_close_matches(name.replace(".", "_"), option_names(), n=1)
+    return close[0] if close else None
 
 
 def _int_text(text: str) -> int | str:
@@ -203,6 +249,80 @@ class ArtifactPublic(BaseModel):
     size_bytes: int
     media_type: str
     url: str
+    sha256: str | None = Field(default=None, description="hex sha256 of the file")
+
+
+# Stable names of a job's final results (``JobPublic.outputs``) -> the artifact they are.
+OUTPUT_ARTIFACTS: dict[str, str] = {
+    "usdc": "export/result.usdc",
+    "usdz": "export/result.usdz",
+    "usdz_arkit": "export/result_arkit.usdz",
+    "glb": "export/result.glb",
+    "splats_ply": "export/result_splats.ply",
+    "splats_spz": "export/result_splats.spz",
+    "preview_mp4": "export/preview.mp4",
+    "poster": "export/poster.png",
+    "metrics_json": "export/metrics.json",
+}
+OUTPUT_NAME_PATTERN = r"^[a-z0-9_]{1,32}$"
+
+
+class OutputPublic(BaseModel):
+    """A final result: where to get it (with the key, or shareable until it expires)."""
+
+    url: str = Field(description="absolute URL; needs 'Authorization: Bearer <key>'")
+    signed_url: str = Field(
+        description="absolute URL that works without a header until it expires "
+        "(DM4D_SIGNED_URL_TTL_S); revoked by rotating the server's signing key"
+    )
+    signed_url_expires_at: datetime
+    size: int
+    sha256: str | None = Field(default=None, description="hex sha256 of the file")
+    media_type: str
+    artifact: str = Field(description="the artifact it is (name under artifacts)")
+
+
+class JobMetrics(BaseModel):
+    """Timings of a job, in seconds."""
+
+    predict_time: float | None = Field(
+        default=None, description="seconds the stages ran (sum over stages; no queueing)"
+    )
+    total_time: float | None = Field(
+        default=None, description="from creation to the terminal state (queueing included)"
+    )
+    stages: dict[str, float] = Field(
+        default_factory=dict, description="seconds each stage ran (a skipped stage: when it ran)"
+    )
+
+
+class WebhookDelivery(BaseModel):
+    """One webhook message of a job and how its delivery went."""
+
+    id: str = Field(description="the webhook-id header: the same on every attempt")
+    event: WebhookEvent
+    type: str = Field(description="payload type, e.g. 'job.completed'")
+    event_id: str = Field(description="id of the job event it reports")
+    state: Literal["pending", "delivered", "failed"]
+    attempts: int = 0
+    last_status: int | None = Field(default=None, description="HTTP status of the last try")
+    last_error: str | None = None
+    next_attempt_at: datetime | None = None
+    delivered_at: datetime | None = None
+
+
+RetentionClass = Literal["inputs", "intermediates", "outputs"]
+
+
+class RetentionInfo(BaseModel):
+    """What the server keeps of a finished job, and until when (operator settings)."""
+
+    expires_at: dict[RetentionClass, datetime] = Field(
+        default_factory=dict, description="when each class of file is deleted (absent: kept)"
+    )
+    deleted: dict[RetentionClass, datetime] = Field(
+        default_factory=dict, description="classes already deleted, and when"
+    )
 
 
 class ArtifactList(BaseModel):
@@ -249,11 +369,22 @@ class JobPublic(BaseModel):
     last_event_id: str | None = Field(
         default=None, description="id of the newest event of this job"
     )
+    outputs: dict[str, OutputPublic] = Field(
+        default_factory=dict,
+        description="final results by stable name (usdc, usdz, usdz_arkit, glb, splats_ply, "
+        "splats_spz, preview_mp4, poster, metrics_json); intermediates stay under artifacts",
+    )
+    metrics: JobMetrics = Field(default_factory=JobMetrics)
+    webhook_deliveries: list[WebhookDelivery] = Field(
+        default_factory=list, description="the job's webhook messages, oldest first"
+    )
+    retention: RetentionInfo = Field(default_factory=RetentionInfo)
 
 
 class JobList(BaseModel):
     items: list[JobPublic]
     next_cursor: str | None = Field(default=None, description="pass as ?cursor= for the next page")
+    next: str | None = Field(default=None, description="absolute URL of the next page")
 
 
 class WorkerPublic(BaseModel):
@@ -310,3 +441,9 @@ class Readiness(BaseModel):
     processes: dict[str, SupervisedProcess] | None = Field(
         default=None, description="under `dm4d serve` only: each supervised process"
     )
+
+
+class WebhookSecret(BaseModel):
+    """The key's webhook signing secret (Standard Webhooks ``whsec_<base64>``)."""
+
+    secret: str = Field(description="verify webhook-signature with it; rotate to replace it")

@@ -17,6 +17,16 @@ Keys (``p`` = prefix, default ``dm4d``)::
     p:idem:<owner>:<sha>    string  Idempotency-Key -> job id (the record keeps the sha, so
                                     deleting the job releases the key)
     p:lease:<id>            string  token of the process executing a stage (SET NX PX)
+    p:finished              zset    terminal jobs by the time they ended (retention sweep)
+    p:wh:jobs               set     jobs whose events the webhook dispatcher still reads
+    p:wh:cursor:<id>        string  last event id the dispatcher turned into deliveries
+    p:wh:queue:<id>         list    pending delivery ids of a job, oldest first
+    p:wh:msg:<delivery id>  hash    one pending message (url, body, attempts)
+    p:wh:due                zset    job id -> when the head of its queue is due
+    p:wh:log:<id>           hash    delivery id -> WebhookDelivery JSON
+    p:wh:secret:<owner>     string  the owner's webhook signing secret (whsec_...)
+    p:maint:lock            string  token of the API process running deliveries and sweeps
+    p:urlkey                string  the random output-URL signing key (when none is set)
     p:authfail:<address>    string  failed authentications of one client address in the
                                     current window (INCR, EXPIRE on the first)
 
@@ -99,6 +109,36 @@ class Keys:
     def auth_failures(self, address: str) -> str:
         return f"{self.prefix}:authfail:{address}"
 
+    def finished(self) -> str:
+        return f"{self.prefix}:finished"
+
+    def webhook_jobs(self) -> str:
+        return f"{self.prefix}:wh:jobs"
+
+    def webhook_cursor(self, job_id: str) -> str:
+        return f"{self.prefix}:wh:cursor:{job_id}"
+
+    def webhook_queue(self, job_id: str) -> str:
+        return f"{self.prefix}:wh:queue:{job_id}"
+
+    def webhook_message(self, delivery_id: str) -> str:
+        return f"{self.prefix}:wh:msg:{delivery_id}"
+
+    def webhook_due(self) -> str:
+        return f"{self.prefix}:wh:due"
+
+    def webhook_log(self, job_id: str) -> str:
+        return f"{self.prefix}:wh:log:{job_id}"
+
+    def webhook_secret(self, owner: str) -> str:
+        return f"{self.prefix}:wh:secret:{owner}"
+
+    def maintenance_lock(self) -> str:
+        return f"{self.prefix}:maint:lock"
+
+    def url_key(self) -> str:
+        return f"{self.prefix}:urlkey"
+
     def transition_keys(self, job_id: str, owner: str) -> list[str]:
         """KEYS of ``TRANSITION_LUA`` in order."""
         return [
@@ -107,6 +147,7 @@ class Keys:
             self.stats(),
             self.owner_active(owner),
             self.active(),
+            self.finished(),
         ]
 
 
@@ -139,13 +180,27 @@ class JobRecord(BaseModel):
     idempotency_sha: str | None = Field(
         default=None, description="sha256 of the Idempotency-Key that created the job"
     )
+    request_sha: str | None = Field(
+        default=None,
+        description="sha256 of the create request (options + upload): a replay with the "
+        "same Idempotency-Key and another body is a conflict",
+    )
+    public_base: str | None = Field(
+        default=None, description="the server's absolute base URL as the creator saw it"
+    )
+    expired: dict[str, datetime] | None = Field(
+        default=None, description="retention classes already deleted -> when"
+    )
+    stage_seconds: dict[str, float] = Field(
+        default_factory=dict, description="from the 'seconds:<stage>' fields the worker sets"
+    )
 
     @property
     def batch(self) -> str | None:
         return self.options.batch
 
     def to_hash(self) -> dict[str, str]:
-        return encode_fields(self.model_dump(mode="json"))
+        return encode_fields(self.model_dump(mode="json", exclude={"stage_seconds"}))
 
     @classmethod
     def from_hash(cls, raw: dict[str, str]) -> JobRecord:
@@ -162,6 +217,9 @@ class JobRecord(BaseModel):
                 data[name] = value == "1"
             else:
                 data[name] = value
+        data["stage_seconds"] = {
+            k.split(":", 1)[1]: float(v) for k, v in raw.items() if k.startswith("seconds:")
+        }
         if data.get("stages") is None:
             data["stages"] = []
         if data.get("rq_ids") is None:
@@ -169,7 +227,7 @@ class JobRecord(BaseModel):
         return cls.model_validate(data)
 
 
-_JSON_FIELDS = frozenset({"stages", "error", "options", "input", "rq_ids", "mask"})
+_JSON_FIELDS = frozenset({"stages", "error", "options", "input", "rq_ids", "mask", "expired"})
 
 
 def encode_fields(values: dict[str, Any]) -> dict[str, str]:
@@ -237,7 +295,8 @@ def is_stream_id(value: str) -> bool:
 
 
 # Conditional state change + field update + event, atomically.
-# KEYS: job hash, events stream, stats hash, owner active set, global active set.
+# KEYS: job hash, events stream, stats hash, owner active set, global active set,
+#       finished zset (terminal jobs by end time, for the retention sweep).
 # ARGV: new state ('' = keep), allowed current states ('*' = any non-terminal,
 #       'any' = no check, else comma list), event type ('' = none), event data,
 #       stream maxlen, then field/value pairs to HSET.
@@ -273,9 +332,14 @@ if new ~= '' and new ~= cur then
   if terminal(new) then
     redis.call('SREM', KEYS[4], id)
     redis.call('SREM', KEYS[5], id)
+    if KEYS[6] then
+      local t = redis.call('TIME')
+      redis.call('ZADD', KEYS[6], tonumber(t[1]) + tonumber(t[2]) / 1e6, id)
+    end
   else
     redis.call('SADD', KEYS[4], id)
     redis.call('SADD', KEYS[5], id)
+    if KEYS[6] then redis.call('ZREM', KEYS[6], id) end
   end
 end
 local eid = ''
@@ -338,3 +402,7 @@ def transition_argv(
 
 def stage_attempt_field(stage: str) -> str:
     return f"attempt:{stage}"
+
+
+def stage_seconds_field(stage: str) -> str:
+    return f"seconds:{stage}"

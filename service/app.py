@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
 import time
 from collections.abc import AsyncIterator
@@ -18,15 +20,18 @@ from fastapi.staticfiles import StaticFiles
 from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 from starlette.requests import Request
+from starlette.responses import Response
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api_schema.errors import ErrorCode
 from api_schema.store import Keys
-from service import artifacts_api, events_api, jobs_api, ops_api
+from service import artifacts_api, events_api, jobs_api, ops_api, outputs_api, webhooks_api
 from service.auth import KeyRing
 from service.disk import private_dir
 from service.errors import ApiError, error_response, install_error_handlers
 from service.logs import install_log_redaction
+from service.maintenance import Maintenance
 from service.metrics import Metrics
 from service.settings import ServiceSettings
 from service.state import AppState
@@ -76,6 +81,40 @@ class _MetricsMiddleware:
             self.metrics.observe(scope["method"], path, status["code"], time.perf_counter() - t0)
 
 
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+
+
+class _OptionsMiddleware:
+    """``OPTIONS <path>`` (not a CORS preflight) answers 204 with ``Allow``: every method
+    the routes of that path take."""
+
+    def __init__(self, app: ASGIApp, api: FastAPI) -> None:
+        self.app = app
+        self.api = api
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        headers = dict(scope.get("headers") or [])
+        if (
+            scope["type"] != "http"
+            or scope["method"] != "OPTIONS"
+            or b"access-control-request-method" in headers
+        ):
+            await self.app(scope, receive, send)
+            return
+        methods = {
+            m
+            for m in _METHODS
+            if any(
+                r.matches({**scope, "method": m})[0] == Match.FULL for r in self.api.router.routes
+            )
+        }
+        if not methods:
+            await self.app(scope, receive, send)
+            return
+        allow = ", ".join(sorted(methods | {"OPTIONS"}))
+        await Response(status_code=204, headers={"Allow": allow})(scope, receive, send)
+
+
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     """Build the API. Redis clients are opened lazily (no I/O here) and closed at shutdown."""
     settings = settings or ServiceSettings()
@@ -105,9 +144,16 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
             settings.mode,
             settings.data_dir,
         )
+        maintenance = Maintenance(state) if settings.maintenance else None
+        task = asyncio.create_task(maintenance.run()) if maintenance else None
         try:
             yield
         finally:
+            if task is not None and maintenance is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+                await maintenance.close()
             await r.aclose()
             await rb.aclose()
             rq_conn.close()
@@ -138,6 +184,8 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
 
     app.include_router(jobs_api.router)
     app.include_router(artifacts_api.router)
+    app.include_router(outputs_api.router)
+    app.include_router(webhooks_api.router)
     app.include_router(events_api.router)
     app.include_router(ops_api.router)
     if settings.dashboard and DASHBOARD_DIR.is_dir():
@@ -151,19 +199,30 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         async def dashboard() -> FileResponse:
             return FileResponse(DASHBOARD_DIR / "index.html", media_type="text/html")
 
+    app.add_middleware(_OptionsMiddleware, api=app)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
             allow_origins=list(settings.cors_origins),
-            allow_methods=["GET", "POST", "DELETE"],
+            allow_methods=["GET", "HEAD", "POST", "DELETE"],
             allow_headers=[
                 "Authorization",
                 "Content-Type",
                 "Idempotency-Key",
                 "Last-Event-ID",
                 "Range",
+                "If-None-Match",
+                "Prefer",
             ],
-            expose_headers=["Location", "Content-Range", "Idempotent-Replayed"],
+            expose_headers=[
+                "Location",
+                "Content-Range",
+                "Idempotent-Replayed",
+                "ETag",
+                "Content-Disposition",
+                "Retry-After",
+                "Preference-Applied",
+            ],
         )
     app.add_middleware(_MetricsMiddleware, metrics=metrics)
     _document_errors_as_error_body(app)

@@ -145,6 +145,9 @@ def _serve(args: argparse.Namespace) -> int:
     logs = private_dir(data_dir / "logs")
     env = dict(os.environ)
     env["DM4D_DATA_DIR"] = str(data_dir)
+    # OpenCV's bundled ffmpeg prints decoder chatter ("moov atom not found") to stderr
+    # while the workers read videos; their errors reach the job record anyway
+    env.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     key = None
     if not env.get("DM4D_API_KEYS"):
         # hex, so a key never starts with "-" (argparse would read "--api-key -x…" as a flag)
@@ -331,6 +334,28 @@ class _RedisHooks:
 
 
 # -- dm4d submit ---------------------------------------------------------------------------
+SUBMIT_EPILOG = """\
+environment:
+  DM4D_SERVER    the server's URL when --server is not given (default http://127.0.0.1:8000)
+  DM4D_API_KEY   the API key when --api-key is not given
+
+job options (--set KEY=VALUE; values are JSON where they parse): the pipeline's dotted
+keys, as `dm4d run --set` takes them, or the service's names for them:
+{keys}
+  and preset=preview|paper, until=STAGE, matting_model=NAME, batch=LABEL, name=TEXT,
+  webhook=URL, webhook_events=start,stage,completed
+
+errors are one line on stderr; exit status 2: bad arguments, 1: the server refused the
+job, could not be reached, or the job failed."""
+
+
+def _option_lines() -> str:
+    from api_schema import JobOptions
+
+    pairs = sorted(JobOptions.config_keys().items(), key=lambda kv: kv[1])
+    return "\n".join(f"  {key:<26} ({name})" for name, key in pairs)
+
+
 def register_submit(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "submit",
@@ -340,10 +365,20 @@ def register_submit(subparsers: Any) -> None:
             "and download result.usdc (or whatever the last stage produced) on success; the "
             "exit code is 0 on success, 1 when the job failed or was canceled."
         ),
+        epilog=SUBMIT_EPILOG.format(keys=_option_lines()),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("video", type=Path)
-    p.add_argument("--server", default=os.environ.get("DM4D_SERVER", "http://127.0.0.1:8000"))
-    p.add_argument("--api-key", default=os.environ.get("DM4D_API_KEY"))
+    p.add_argument(
+        "--server",
+        default=os.environ.get("DM4D_SERVER", "http://127.0.0.1:8000"),
+        help="the server's URL (default: $DM4D_SERVER, else http://127.0.0.1:8000)",
+    )
+    p.add_argument(
+        "--api-key",
+        default=os.environ.get("DM4D_API_KEY"),
+        help="API key (default: $DM4D_API_KEY)",
+    )
     p.add_argument("--wait", action="store_true", help="follow the job to its end")
     p.add_argument("--out", type=Path, default=None, help="download folder (default ./<job id>)")
     p.add_argument(
@@ -351,7 +386,8 @@ def register_submit(subparsers: Any) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="job option, e.g. --set n_frames=8 --set preset=paper (repeatable)",
+        help="job option, e.g. --set refine.steps=100 --set preset=paper (repeatable; "
+        "the keys are listed below)",
     )
     p.add_argument("--idempotency-key", default=None)
     p.set_defaults(func=_submit)
@@ -368,6 +404,66 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
         except json.JSONDecodeError:
             out[k.strip()] = v
     return out
+
+
+def job_options(items: list[str]) -> dict[str, Any]:
+    """``--set`` items as the options the server takes, checked here first: an unknown key
+    gets a "did you mean", a pipeline setting the service does not take says so, and a
+    bad value the option's own message (``ValueError``, one line)."""
+    from pydantic import ValidationError
+
+    from api_schema import JobOptions
+    from api_schema.jobs import option_names, suggest_option
+    from api_schema.settings import pipeline_settings
+
+    options = parse_sets(items)
+    if isinstance(options.get("webhook_events"), str):
+        options["webhook_events"] = [e.strip() for e in options["webhook_events"].split(",")]
+    known = set(option_names())
+    for key in options:
+        if key in known:
+            continue
+        if key in pipeline_settings():
+            raise ValueError(
+                f"{key!r} is a pipeline setting the service does not take (only `dm4d run "
+                "--set` does); see `dm4d submit --help` for the keys it takes"
+            )
+        hint = suggest_option(key)
+        raise ValueError(f"unknown option {key!r}" + (f"; did you mean {hint!r}?" if hint else ""))
+    try:
+        JobOptions.model_validate(options)
+    except ValidationError as exc:
+        raise ValueError(one_line_errors([dict(e) for e in exc.errors()])) from None
+    return options
+
+
+def one_line_errors(errors: list[dict[str, Any]]) -> str:
+    return "; ".join(
+        f"{'.'.join(str(p) for p in e.get('loc', ())) or 'options'}: {e.get('msg', '')}"
+        for e in errors
+    )
+
+
+def client_error_line(exc: Any, server: str) -> str:
+    """A ``ClientError`` (or an httpx transport error) as one line."""
+    import httpx
+
+    if isinstance(exc, httpx.ConnectError):
+        return (
+            f"cannot reach the dm4d server at {server} (connection refused or no such host); "
+            "is it running? (--server or DM4D_SERVER)"
+        )
+    if isinstance(exc, httpx.TimeoutException):
+        return f"the dm4d server at {server} did not answer in time"
+    if isinstance(exc, httpx.HTTPError):
+        return f"talking to the dm4d server at {server} failed: {type(exc).__name__}"
+    line = f"the server refused: {exc.status} {exc.code}: {exc.message}"
+    if exc.status == 401:
+        line += " (check --api-key or DM4D_API_KEY)"
+    detail = exc.detail
+    if isinstance(detail, dict) and isinstance(detail.get("errors"), list):
+        line += f" ({one_line_errors(detail['errors'])})"
+    return line
 
 
 class _Bar:
@@ -396,6 +492,30 @@ def _bar(progress: float, width: int = 30) -> str:
 
 
 def _submit(args: argparse.Namespace) -> int:
+    import httpx
+
+    from service.client import ClientError
+
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request is noise here
+    if not args.api_key:
+        _err("dm4d submit: an API key is needed: --api-key KEY or DM4D_API_KEY")
+        return 2
+    if not args.video.is_file():
+        _err(f"dm4d submit: no such file: {args.video}")
+        return 2
+    try:
+        options = job_options(args.set)
+    except ValueError as exc:
+        _err(f"dm4d submit: {exc}")
+        return 2
+    try:
+        return _submit_job(args, options)
+    except (ClientError, httpx.HTTPError) as exc:
+        _err(f"dm4d submit: {client_error_line(exc, args.server)}")
+        return 1
+
+
+def _submit_job(args: argparse.Namespace, options: dict[str, Any]) -> int:
     from api_schema import (
         ProgressEvent,
         RetryingEvent,
@@ -405,26 +525,8 @@ def _submit(args: argparse.Namespace) -> int:
     )
     from service.client import ClientError, Dm4dClient, result_artifacts
 
-    logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request is noise here
-    if not args.api_key:
-        _err("an API key is needed: --api-key KEY or DM4D_API_KEY")
-        return 2
-    if not args.video.is_file():
-        _err(f"no such file: {args.video}")
-        return 2
-    try:
-        options = parse_sets(args.set)
-    except ValueError as exc:
-        _err(str(exc))
-        return 2
     with Dm4dClient(args.server, args.api_key) as client:
-        try:
-            job = client.create_job(args.video, options, args.idempotency_key)
-        except ClientError as exc:
-            _err(f"rejected: {exc.code}: {exc.message}")
-            if exc.detail:
-                _err(json.dumps(exc.detail, indent=2))
-            return 1
+        job = client.create_job(args.video, options, args.idempotency_key)
         _out(f"job {job.id} {job.state.value}")
         if not args.wait:
             _out(job.model_dump_json(indent=2))
@@ -448,7 +550,7 @@ def _submit(args: argparse.Namespace) -> int:
                     bar.show(f"{_bar(ev.progress)} {ev.state.value}")
         except ClientError as exc:
             bar.done()
-            _err(f"lost the event stream: {exc}")
+            _err(f"dm4d submit: lost the event stream: {exc}")
             return 1
         bar.done()
         job = client.get_job(job.id)

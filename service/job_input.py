@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
 from api_schema import JobOptions
 from api_schema.errors import ErrorCode
-from api_schema.jobs import model_registry_names
+from api_schema.jobs import model_registry_names, suggest_option
 from service.disk import Quota, folders_bytes, private_dir
 from service.errors import ApiError
 from service.probe import ProbeLimits, ProbeResult, unpack_frames
@@ -24,7 +25,7 @@ def parse_options(raw: str | None, st: AppState) -> JobOptions:
     try:
         opts = JobOptions.model_validate_json(raw) if raw and raw.strip() else JobOptions()
     except ValidationError as exc:
-        errors = [{"loc": list(e["loc"]), "msg": e["msg"], "type": e["type"]} for e in exc.errors()]
+        errors = [_option_error(e) for e in exc.errors()]
         raise ApiError(
             ErrorCode.invalid_options, "the job options are invalid", {"errors": errors}
         ) from None
@@ -50,6 +51,17 @@ def parse_options(raw: str | None, st: AppState) -> JobOptions:
             {"errors": [{"loc": ["until"], "msg": "unknown stage", "type": "value_error"}]},
         )
     return opts
+
+
+def _option_error(e: Any) -> dict[str, Any]:
+    """A validation error of the options; an unknown key gets a "did you mean"."""
+    out = {"loc": list(e["loc"]), "msg": e["msg"], "type": e["type"]}
+    if e["type"] == "extra_forbidden" and e["loc"] and isinstance(e["loc"][0], str):
+        hint = suggest_option(e["loc"][0])
+        if hint:
+            out["msg"] = f"unknown option; did you mean {hint!r}?"
+            out["suggestion"] = hint
+    return out
 
 
 def check_prompt(opts: JobOptions, width: int | None, height: int | None) -> None:

@@ -6,30 +6,32 @@ from __future__ import annotations
 import hashlib
 import logging
 import shutil
+import time
 from typing import Annotated
+from urllib.parse import urlencode
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
 from api_schema import (
-    ArtifactPublic,
     ErrorBody,
     InputInfo,
     JobList,
+    JobOptions,
     JobPublic,
     JobState,
     LogEvent,
     StatusEvent,
 )
 from api_schema.errors import ERROR_STATUS, ErrorCode
-from api_schema.jobs import StageProgress
 from api_schema.store import JobRecord, encode_fields, is_job_id, new_job_id, utcnow
-from service import job_input, queueing
+from service import job_input, queueing, webhooks
 from service.auth import Owner
 from service.errors import ApiError
 from service.probe import probe_upload
 from service.state import AppState, app_state
-from service.uploads import receive_upload
+from service.uploads import Upload, receive_upload
+from service.views import base_url, job_public, jobs_public
 
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
@@ -49,43 +51,8 @@ def error_responses(*codes: ErrorCode) -> dict[int | str, dict[str, object]]:
     return out
 
 
-def to_public(
-    rec: JobRecord, artifacts: list[ArtifactPublic], last_event_id: str | None
-) -> JobPublic:
-    base = f"/v1/jobs/{rec.id}"
-    sp = (
-        StageProgress(step=rec.step, total=rec.total)
-        if rec.step is not None and rec.total is not None
-        else None
-    )
-    return JobPublic(
-        id=rec.id,
-        state=rec.state,
-        stage=rec.stage,
-        stages=rec.stages,
-        progress=min(max(rec.progress, 0.0), 1.0),
-        stage_progress=sp,
-        attempt=rec.attempt,
-        error=rec.error,
-        options=rec.options,
-        input=rec.input,
-        batch=rec.options.batch,
-        name=rec.options.name,
-        created_at=rec.created_at,
-        updated_at=rec.updated_at,
-        started_at=rec.started_at,
-        finished_at=rec.finished_at,
-        cancel_requested=rec.cancel_requested,
-        artifacts=artifacts,
-        mask=rec.mask,
-        events_url=f"{base}/events",
-        last_event_id=last_event_id,
-    )
-
-
-async def _public(st: AppState, rec: JobRecord) -> JobPublic:
-    arts = await st.store.artifacts(rec.id, f"/v1/jobs/{rec.id}")
-    return to_public(rec, arts, await st.store.last_event_id(rec.id))
+async def _public(st: AppState, rec: JobRecord, request: Request) -> JobPublic:
+    return await job_public(st, rec, base_url(st, request))
 
 
 async def owned_job(
@@ -128,14 +95,69 @@ _CREATE_BODY = {
 }
 
 
-async def _replay(st: AppState, owner: str, job_id: str) -> JobPublic:
+def _request_sha(opts: JobOptions, upload: Upload) -> str:
+    """What a create request asks for: its options (as parsed, so ``refine.steps`` and
+    ``refine_steps`` are one request) and the upload's bytes."""
+    return hashlib.sha256(f"{opts.model_dump_json()}\n{upload.sha256}".encode()).hexdigest()
+
+
+async def _replay(st: AppState, request: Request, owner: str, job_id: str) -> JobPublic:
+    """The job an earlier request with this Idempotency-Key made, if this request asks for
+    the same (its body is read to compare); 409 otherwise."""
+    s = st.settings
+    scratch = s.jobs_dir / ".replay" / new_job_id()
+    try:
+        upload = await receive_upload(request, scratch / "upload.bin", s.max_upload_bytes, None)
+        opts = job_input.parse_options(upload.fields.get("options"), st)
+    finally:
+        await run_in_threadpool(shutil.rmtree, scratch, True)
     rec = await st.store.get(job_id)
     if rec is None or rec.owner != owner:
         raise ApiError(
             ErrorCode.idempotency_in_progress,
             "a request with this Idempotency-Key is still being processed",
         )
-    return await _public(st, rec)
+    if rec.request_sha is not None and rec.request_sha != _request_sha(opts, upload):
+        raise ApiError(
+            ErrorCode.idempotency_conflict,
+            "this Idempotency-Key was used for a request with another body (options or "
+            "file); use a new key for a new job",
+            {"job_id": job_id},
+        )
+    return await _public(st, rec, request)
+
+
+def _prefer_wait(header: str | None, cap: int) -> int | None:
+    """Seconds of ``Prefer: wait=N`` (RFC 7240), capped; None without it."""
+    for pref in (header or "").split(","):
+        name, _, value = pref.strip().partition("=")
+        if name.strip().lower() == "wait" and value.strip().isdigit():
+            return min(int(value.strip()), cap)
+    return None
+
+
+async def _wait_terminal(st: AppState, job_id: str, seconds: float) -> None:
+    """Return when the job is in a terminal state or ``seconds`` have passed."""
+    deadline = time.monotonic() + seconds
+    last = await st.store.last_event_id(job_id) or "0-0"
+    while (left := deadline - time.monotonic()) > 0:
+        rec = await st.store.get(job_id)
+        if rec is None or rec.state.terminal:
+            return
+        block = max(1, min(int(left * 1000), st.settings.events_block_ms))
+        events = await st.store.read_events(job_id, last, 100, block)
+        if events:
+            last = events[-1].id
+
+
+def too_many_jobs(st: AppState) -> ApiError:
+    s = st.settings
+    return ApiError(
+        ErrorCode.too_many_jobs,
+        f"at most {s.max_active_jobs_per_key} queued or running jobs per API key",
+        {"limit": s.max_active_jobs_per_key, "retry_after_s": s.too_many_jobs_retry_after_s},
+        headers={"Retry-After": str(s.too_many_jobs_retry_after_s)},
+    )
 
 
 @router.post(
@@ -149,6 +171,7 @@ async def _replay(st: AppState, owner: str, job_id: str) -> JobPublic:
         **error_responses(
             ErrorCode.invalid_request,
             ErrorCode.idempotency_in_progress,
+            ErrorCode.idempotency_conflict,
             ErrorCode.upload_too_large,
             ErrorCode.archive_too_large,
             ErrorCode.archive_too_many_members,
@@ -162,6 +185,7 @@ async def _replay(st: AppState, owner: str, job_id: str) -> JobPublic:
             ErrorCode.video_too_long,
             ErrorCode.frame_too_large,
             ErrorCode.prompt_outside_frame,
+            ErrorCode.webhook_not_allowed,
             ErrorCode.too_many_jobs,
         ),
     },
@@ -172,6 +196,14 @@ async def create_job(
     owner: Owner,
     st: State,
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+    prefer: Annotated[
+        str | None,
+        Header(
+            max_length=200,
+            description="'wait=N': answer when the job has ended or after N seconds "
+            "(at most DM4D_MAX_PREFER_WAIT_S)",
+        ),
+    ] = None,
 ) -> JobPublic:
     s = st.settings
     key_sha = hashlib.sha256(idempotency_key.encode()).hexdigest() if idempotency_key else None
@@ -181,17 +213,13 @@ async def create_job(
         if held != job_id:
             response.status_code = 200
             response.headers["Idempotent-Replayed"] = "true"
-            return await _replay(st, owner, held)
+            return await _replay(st, request, owner, held)
     job_dir = s.jobs_dir / job_id
     receiving = st.uploads.setdefault(owner, set())
     receiving.add(job_id)
     try:
         if await st.store.active_count(owner) >= s.max_active_jobs_per_key:
-            raise ApiError(
-                ErrorCode.too_many_jobs,
-                f"at most {s.max_active_jobs_per_key} queued or running jobs per API key",
-                {"limit": s.max_active_jobs_per_key},
-            )
+            raise too_many_jobs(st)
         quota = await job_input.owner_quota(st, owner)
         if quota.left <= 0:
             raise quota.error()
@@ -201,6 +229,8 @@ async def create_job(
         opts = job_input.parse_options(upload.fields.get("options"), st)
         if upload.path is None:  # receive_upload raised already; this narrows the type
             raise ApiError(ErrorCode.missing_video, "the request has no 'video' file part")
+        if opts.webhook:
+            await webhooks.check_webhook(opts.webhook, st)
         limits = job_input.probe_limits(st, opts.preset, upload.size)
         quota = quota.plus(upload.size)
         probe = await run_in_threadpool(probe_upload, upload.path, limits, upload.filename, quota)
@@ -228,6 +258,8 @@ async def create_job(
             created_at=now,
             updated_at=now,
             idempotency_sha=key_sha,
+            request_sha=_request_sha(opts, upload),
+            public_base=base_url(st, request),
         )
         await st.store.create(
             rec, StatusEvent(job_id=job_id, time=now, state=JobState.queued, progress=0.0)
@@ -246,8 +278,12 @@ async def create_job(
     await _enqueue(st, rec)
     st.metrics.jobs_created += 1
     response.headers["Location"] = f"/v1/jobs/{job_id}"
+    wait = _prefer_wait(prefer, s.max_prefer_wait_s)
+    if wait is not None:
+        await _wait_terminal(st, job_id, wait)
+        response.headers["Preference-Applied"] = f"wait={wait}"
     fresh = await st.store.get(job_id)
-    return await _public(st, fresh or rec)
+    return await _public(st, fresh or rec, request)
 
 
 async def _enqueue(st: AppState, rec: JobRecord) -> None:
@@ -276,6 +312,7 @@ async def _enqueue(st: AppState, rec: JobRecord) -> None:
     "", response_model=JobList, summary="List your jobs, newest first", responses=error_responses()
 )
 async def list_jobs(
+    request: Request,
     owner: Owner,
     st: State,
     state: JobState | None = None,
@@ -298,13 +335,17 @@ async def list_jobs(
                 found.append(rec)
                 if len(found) == limit:
                     break
-    bases = [f"/v1/jobs/{r.id}" for r in found]
-    arts = await st.store.artifacts_many([r.id for r in found], bases)
-    last = await st.store.last_event_ids([r.id for r in found])
-    items = [to_public(r, a, e) for r, a, e in zip(found, arts, last, strict=True)]
+    items = await jobs_public(st, found, base_url(st, request))
     more = pos is not None and bool(await st.store.page(owner, batch, pos, 1))
     next_cursor = pos if more else None
-    return JobList(items=items, next_cursor=next_cursor)
+    next_url = None
+    if next_cursor is not None:
+        query = urlencode(
+            {k: v for k, v in request.query_params.items() if k != "cursor"}
+            | {"cursor": next_cursor}
+        )
+        next_url = f"{base_url(st, request)}/v1/jobs?{query}"
+    return JobList(items=items, next_cursor=next_cursor, next=next_url)
 
 
 @router.get(
@@ -313,8 +354,8 @@ async def list_jobs(
     summary="Get one job",
     responses=error_responses(ErrorCode.job_not_found),
 )
-async def get_job(rec: OwnedJob, st: State) -> JobPublic:
-    return await _public(st, rec)
+async def get_job(request: Request, rec: OwnedJob, st: State) -> JobPublic:
+    return await _public(st, rec, request)
 
 
 @router.post(
@@ -326,9 +367,9 @@ async def get_job(rec: OwnedJob, st: State) -> JobPublic:
         **error_responses(ErrorCode.job_not_found, ErrorCode.job_not_cancelable),
     },
 )
-async def cancel_job(rec: OwnedJob, st: State, response: Response) -> JobPublic:
+async def cancel_job(request: Request, rec: OwnedJob, st: State, response: Response) -> JobPublic:
     if rec.state == JobState.canceled:
-        return await _public(st, rec)
+        return await _public(st, rec, request)
     if rec.state.terminal:
         raise ApiError(
             ErrorCode.job_not_cancelable,
@@ -361,7 +402,7 @@ async def cancel_job(rec: OwnedJob, st: State, response: Response) -> JobPublic:
     else:
         response.status_code = 202
     fresh = await st.store.get(rec.id)
-    return await _public(st, fresh or rec)
+    return await _public(st, fresh or rec, request)
 
 
 @router.post(
@@ -375,18 +416,21 @@ async def cancel_job(rec: OwnedJob, st: State, response: Response) -> JobPublic:
         ErrorCode.disk_quota_exceeded,
     ),
 )
-async def retry_job(rec: OwnedJob, st: State) -> JobPublic:
+async def retry_job(request: Request, rec: OwnedJob, st: State) -> JobPublic:
     if rec.state not in (JobState.failed, JobState.canceled):
         raise ApiError(
             ErrorCode.job_not_retryable,
             f"only failed or canceled jobs can be retried; this one is {rec.state.value}",
             {"state": rec.state.value},
         )
-    if await st.store.active_count(rec.owner) >= st.settings.max_active_jobs_per_key:
+    if rec.expired and ("inputs" in rec.expired or "intermediates" in rec.expired):
         raise ApiError(
-            ErrorCode.too_many_jobs,
-            f"at most {st.settings.max_active_jobs_per_key} queued or running jobs per API key",
+            ErrorCode.job_not_retryable,
+            "the job's files were deleted (retention); create a new job",
+            {"deleted": sorted(rec.expired)},
         )
+    if await st.store.active_count(rec.owner) >= st.settings.max_active_jobs_per_key:
+        raise too_many_jobs(st)
     quota = await job_input.owner_quota(st, rec.owner)
     if quota.left <= 0:  # its stages will write more
         raise quota.error()
@@ -417,8 +461,10 @@ async def retry_job(rec: OwnedJob, st: State) -> JobPublic:
     fresh = await st.store.get(rec.id)
     if fresh is None:  # deleted between the transition and now: no 500 from an assert
         raise ApiError(ErrorCode.job_not_found, f"no job {rec.id!r}", {"job_id": rec.id})
+    if fresh.options.webhook:  # the new run's events are sent too
+        await st.store.r.sadd(st.store.keys.webhook_jobs(), rec.id)
     await _enqueue(st, fresh)
-    return await _public(st, (await st.store.get(rec.id)) or fresh)
+    return await _public(st, (await st.store.get(rec.id)) or fresh, request)
 
 
 @router.delete(

@@ -1,18 +1,23 @@
-"""File downloads with single-range HTTP Range support (RFC 9110 §14).
+"""File downloads (RFC 9110): single-range Range support, HEAD, strong ETags.
 
 ``bytes=a-b``, ``bytes=a-`` and ``bytes=-n`` give 206 with ``Content-Range``; a range
 that starts past the end gives 416 (with ``Content-Range: bytes */size`` and our error
 body); a malformed or multi-range header is ignored (200, the whole file), as the RFC
-allows.
+allows. The ETag is the file's sha256 (strong: artifacts are written once, atomically)
+or, where no checksum is recorded, its size and modification time; ``If-None-Match``
+with it answers 304, and ``If-Range`` with another one sends the whole file. HEAD
+answers the same headers without a body. ``Content-Disposition`` carries a filename of
+``[A-Za-z0-9._-]`` only.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import AsyncIterator
 from pathlib import Path
 
 import anyio
-from fastapi.responses import StreamingResponse
+from fastapi.responses import Response, StreamingResponse
 
 from api_schema.errors import ErrorCode
 from api_schema.jobs import artifact_media_type as media_type
@@ -72,17 +77,59 @@ async def _read(path: Path, start: int, length: int) -> AsyncIterator[bytes]:
             yield chunk
 
 
-def file_response(path: Path, range_header: str | None) -> StreamingResponse:
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def safe_disposition(filename: str, inline: bool = False) -> str:
+    name = _UNSAFE.sub("_", filename).lstrip(".")[:120] or "download"
+    return f'{"inline" if inline else "attachment"}; filename="{name}"'
+
+
+def etag_of(path: Path, sha256: str | None) -> str:
+    if sha256:
+        return f'"{sha256}"'
+    st = path.stat()
+    return f'"{st.st_size:x}-{st.st_mtime_ns:x}"'
+
+
+def _matches(header: str | None, etag: str) -> bool:
+    """``If-None-Match`` (weak comparison, RFC 9110 §13.1.2): ``*`` or a listed tag."""
+    if not header:
+        return False
+    tags = [t.strip().removeprefix("W/") for t in header.split(",")]
+    return "*" in tags or etag in tags
+
+
+def file_response(
+    path: Path,
+    range_header: str | None,
+    *,
+    method: str = "GET",
+    sha256: str | None = None,
+    if_none_match: str | None = None,
+    if_range: str | None = None,
+    filename: str | None = None,
+    inline: bool = False,
+) -> Response:
     size = path.stat().st_size
+    etag = etag_of(path, sha256)
+    headers = {"Accept-Ranges": "bytes", "ETag": etag, "Cache-Control": "private, no-cache"}
+    if filename:
+        headers["Content-Disposition"] = safe_disposition(filename, inline)
+    if _matches(if_none_match, etag):
+        return Response(status_code=304, headers=headers)
+    if if_range is not None and if_range.strip() != etag:
+        range_header = None  # the client's copy is another version: send it all
     rng = parse_range(range_header, size)
-    headers = {"Accept-Ranges": "bytes"}
-    if rng is None:
-        headers["Content-Length"] = str(size)
-        return StreamingResponse(_read(path, 0, size), media_type=media_type(path), headers=headers)
-    start, end = rng
-    length = end - start + 1
+    start, end = rng if rng is not None else (0, size - 1)
+    length = end - start + 1 if size else 0
     headers["Content-Length"] = str(length)
-    headers["Content-Range"] = f"bytes {start}-{end}/{size}"
+    status = 200
+    if rng is not None:
+        status = 206
+        headers["Content-Range"] = f"bytes {start}-{end}/{size}"
+    if method == "HEAD":
+        return Response(status_code=status, headers=headers, media_type=media_type(path))
     return StreamingResponse(
-        _read(path, start, length), status_code=206, media_type=media_type(path), headers=headers
+        _read(path, start, length), status_code=status, media_type=media_type(path), headers=headers
     )

@@ -7,6 +7,7 @@ every origin, or short plain-text keys.
 from __future__ import annotations
 
 import hashlib
+import ipaddress
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -149,19 +150,84 @@ class ServiceSettings(BaseSettings):
     events_keepalive_s: float = Field(default=15.0, gt=0)
     events_block_ms: int = Field(default=5000, ge=10)
     dashboard: bool = True
+    public_url: str | None = Field(
+        default=None,
+        pattern=r"^https?://[^\s/]+(/[^\s]*)?$",
+        description="absolute base URL of the API for outputs, signed URLs and webhook "
+        "payloads (default: the one each request came in on)",
+    )
+    url_signing_keys: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="comma-separated 'kid:secret' keys for signed output URLs; the first "
+        "signs, all verify (drop one to revoke its URLs). Empty: a random key kept in Redis",
+    )
+    signed_url_ttl_s: int = Field(default=3600, ge=1, le=7 * 86400)
+    webhook_allow_networks: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="comma-separated networks (CIDR) a webhook may reach even though they "
+        "are private, loopback or link-local, e.g. '127.0.0.1/32'",
+    )
+    webhook_retry_s: Annotated[list[float], NoDecode] = Field(
+        default_factory=lambda: [5.0, 30.0, 120.0, 600.0, 1800.0, 3600.0],
+        description="waits before each retry of a failed webhook delivery (then it fails)",
+    )
+    webhook_timeout_s: float = Field(default=10.0, gt=0, le=60)
+    webhook_poll_s: float = Field(default=0.25, gt=0, le=10)
+    maintenance: bool = Field(
+        default=True,
+        description="this API process delivers webhooks and sweeps expired files (one "
+        "process at a time does, under a Redis lock)",
+    )
+    retain_inputs_s: int | None = Field(default=None, ge=0, description="None: keep forever")
+    retain_intermediates_s: int | None = Field(default=None, ge=0)
+    retain_outputs_s: int | None = Field(default=None, ge=0)
+    sweep_interval_s: float = Field(default=60.0, gt=0)
+    too_many_jobs_retry_after_s: int = Field(
+        default=30, ge=1, description="Retry-After of a 429 too_many_jobs"
+    )
+    max_prefer_wait_s: int = Field(default=60, ge=0, le=600, description="cap of Prefer: wait=N")
 
-    @field_validator("api_keys", "cors_origins", "stages", mode="before")
+    @field_validator(
+        "api_keys",
+        "cors_origins",
+        "stages",
+        "url_signing_keys",
+        "webhook_allow_networks",
+        mode="before",
+    )
     @classmethod
     def _split_csv(cls, v: Any) -> Any:
         if isinstance(v, str):
             return [s.strip() for s in v.split(",") if s.strip()]
         return v
 
-    @field_validator("retry_intervals", mode="before")
+    @field_validator("retry_intervals", "webhook_retry_s", mode="before")
     @classmethod
-    def _split_ints(cls, v: Any) -> Any:
+    def _split_numbers(cls, v: Any) -> Any:
         if isinstance(v, str):
-            return [int(s) for s in v.split(",") if s.strip()]
+            return [s.strip() for s in v.split(",") if s.strip()]
+        return v
+
+    @field_validator("webhook_allow_networks")
+    @classmethod
+    def _networks(cls, v: list[str]) -> list[str]:
+        for net in v:
+            try:
+                ipaddress.ip_network(net, strict=False)
+            except ValueError:
+                raise ValueError(f"not a network: {net!r} (want CIDR, e.g. 10.0.0.0/8)") from None
+        return v
+
+    @field_validator("url_signing_keys")
+    @classmethod
+    def _signing_keys(cls, v: list[str]) -> list[str]:
+        for entry in v:
+            kid, sep, secret = entry.partition(":")
+            if not sep or not re.fullmatch(r"[A-Za-z0-9_-]{1,32}", kid) or len(secret) < 16:
+                raise ValueError(
+                    "url signing keys must be 'kid:secret' with a kid of [A-Za-z0-9_-] and a "
+                    "secret of at least 16 characters"
+                )
         return v
 
     @field_validator("stages")

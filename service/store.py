@@ -96,6 +96,8 @@ class JobStore:
             pipe.sadd(k.owner_active(record.owner), record.id)
             pipe.sadd(k.active(), record.id)
             pipe.hincrby(k.stats(), record.state.value, 1)
+            if record.options.webhook:
+                pipe.sadd(k.webhook_jobs(), record.id)
             pipe.xadd(
                 k.events(record.id),
                 {"type": etype, "data": edata},
@@ -127,6 +129,9 @@ class JobStore:
         k = self.keys
         async with self.r.pipeline(transaction=True) as pipe:
             pipe.delete(k.job(record.id), k.events(record.id), k.artifacts(record.id))
+            pipe.delete(k.webhook_log(record.id), k.webhook_cursor(record.id))
+            pipe.srem(k.webhook_jobs(), record.id)
+            pipe.zrem(k.finished(), record.id)
             pipe.zrem(k.owner_jobs(record.owner), record.id)
             if record.batch:
                 pipe.zrem(k.owner_batch(record.owner, record.batch), record.id)
@@ -168,6 +173,21 @@ class JobStore:
 
     async def has_artifact(self, job_id: str, name: str) -> bool:
         return bool(await self.r.hexists(self.keys.artifacts(job_id), name))
+
+    async def artifact(self, job_id: str, name: str) -> ArtifactPublic | None:
+        raw = await self.r.hget(self.keys.artifacts(job_id), name)
+        if raw is None:
+            return None
+        return _artifacts({name: raw}, f"/v1/jobs/{job_id}")[0]
+
+    async def webhook_logs(self, job_ids: list[str]) -> list[dict[str, str]]:
+        """The webhook delivery log (delivery id -> WebhookDelivery JSON) of each job."""
+        if not job_ids:
+            return []
+        async with self.r.pipeline(transaction=False) as pipe:
+            for jid in job_ids:
+                pipe.hgetall(self.keys.webhook_log(jid))
+            return list(await pipe.execute())
 
     # -- events -------------------------------------------------------------------------
     async def events_after(self, job_id: str, after: str, count: int) -> list[Event]:

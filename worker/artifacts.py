@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 from api_schema import ArtifactEvent, ArtifactPublic
@@ -35,12 +36,15 @@ def register(
     store: WorkerStore, rec: JobRecord, name: str, stage: str, job_dir: Path, announce: bool = True
 ) -> ArtifactPublic:
     path = job_dir / name
+    with path.open("rb") as fh:  # the service's ETag and the outputs' checksum
+        digest = hashlib.file_digest(fh, "sha256").hexdigest()
     art = ArtifactPublic(
         name=name,
         stage=stage,
         size_bytes=path.stat().st_size,
         media_type=media_type(name),
         url=f"/v1/jobs/{rec.id}/artifacts/{name}",
+        sha256=digest,
     )
     store.add_artifact(rec.id, art)
     if announce:

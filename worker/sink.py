@@ -20,7 +20,7 @@ from api_schema import (
     StageFinishedEvent,
     StageStartedEvent,
 )
-from api_schema.store import JobRecord, utcnow
+from api_schema.store import JobRecord, stage_seconds_field, utcnow
 from pipeline import fileio
 from worker.store import WorkerStore
 
@@ -139,12 +139,15 @@ class RedisProgressSink:
         if not self._started:
             self._retrying(None)
         done = self.overall(1, 1)
+        fields: dict[str, object] = {"progress": done, "updated_at": self._now()}
+        if not skipped:  # a skipped stage keeps the time it took when it ran (job metrics)
+            fields[stage_seconds_field(stage)] = round(seconds, 6)
         self.store.emit(
             self.rec,
             StageFinishedEvent(
                 job_id=self.rec.id, time=self._now(), stage=stage, skipped=skipped, seconds=seconds
             ),
-            {"progress": done, "updated_at": self._now()},
+            fields,
         )
 
     def log(self, stage: str, message: str) -> None:

@@ -210,6 +210,18 @@ def descendants(pid: int) -> set[int]:
     return out
 
 
+def wait_job(c: httpx.Client, job_id: str, pred: object, timeout: float = 30.0) -> dict:
+    """The job once ``pred(job)`` holds (polled every 50 ms); fails after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        job = dict(c.get(f"/v1/jobs/{job_id}").json())
+        if pred(job):  # type: ignore[operator]
+            return job
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out; job is {job}")
+        time.sleep(0.05)
+
+
 def post_video(c: httpx.Client, video: Path, **options: object) -> httpx.Response:
     """``POST /v1/jobs`` with ``video`` and the JSON ``options``."""
     import json

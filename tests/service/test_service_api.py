@@ -128,7 +128,7 @@ def test_create_get_list_paginate_filter(stack: Stack, videos: dict[str, Path]) 
             "good"
         ].read_bytes()
     with stack.client(BOB) as c:
-        assert c.get("/v1/jobs").json() == {"items": [], "next_cursor": None}
+        assert c.get("/v1/jobs").json() == {"items": [], "next_cursor": None, "next": None}
 
 
 def test_idempotency_key(stack: Stack, videos: dict[str, Path]) -> None:
@@ -146,6 +146,33 @@ def test_idempotency_key(stack: Stack, videos: dict[str, Path]) -> None:
     with stack.client() as c:  # a rejected upload does not burn its key
         assert post(c, videos["empty"], {}, headers={"Idempotency-Key": "k-3"}).status_code == 422
         assert post(c, videos["good"], {}, headers={"Idempotency-Key": "k-3"}).status_code == 201
+
+
+def test_idempotency_key_with_another_body_is_a_conflict(
+    stack: Stack, videos: dict[str, Path]
+) -> None:
+    """Same key + same request (also written with the pipeline's dotted keys) replays;
+    other options or other bytes are 409 idempotency_conflict; no job is made for them,
+    and deleting the job releases the key."""
+    key = {"Idempotency-Key": "conflict-1"}
+    with stack.client() as c:
+        a = post(c, videos["good"], {"refine_steps": 7}, headers=key)
+        assert a.status_code == 201, a.text
+        same = post(c, videos["good"], {"refine.steps": 7}, headers=key)
+        assert same.status_code == 200 and same.json()["id"] == a.json()["id"]
+        other_opts = post(c, videos["good"], {"refine_steps": 8}, headers=key)
+        body = assert_error(other_opts, 409, "idempotency_conflict")
+        assert body["detail"] == {"job_id": a.json()["id"]}
+        other_file = post(c, videos["truncated"], {"refine_steps": 7}, headers=key)
+        assert_error(other_file, 409, "idempotency_conflict")
+        assert [j["id"] for j in c.get("/v1/jobs").json()["items"]] == [a.json()["id"]]
+        assert not (stack.data_dir / "jobs" / ".replay").exists() or not any(
+            (stack.data_dir / "jobs" / ".replay").iterdir()
+        )
+        assert c.post(f"/v1/jobs/{a.json()['id']}/cancel").status_code == 200
+        assert c.delete(f"/v1/jobs/{a.json()['id']}").status_code == 204
+        fresh = post(c, videos["good"], {"refine_steps": 8}, headers=key)  # released
+        assert fresh.status_code == 201 and fresh.json()["id"] != a.json()["id"]
 
 
 def test_bad_inputs_have_their_codes_and_leave_other_jobs_untouched(
@@ -221,8 +248,10 @@ def test_limits_cancel_retry_delete(stack: Stack, videos: dict[str, Path]) -> No
     s = worker_store(stack)
     with stack.client() as c:
         ids = [post(c, videos["good"]).json()["id"] for _ in range(4)]
-        limit = assert_error(post(c, videos["good"]), 429, "too_many_jobs")
-        assert limit["detail"] == {"limit": 4}
+        refused = post(c, videos["good"])
+        limit = assert_error(refused, 429, "too_many_jobs")
+        assert limit["detail"] == {"limit": 4, "retry_after_s": 30}
+        assert refused.headers["Retry-After"] == "30"
         assert_error(c.delete(f"/v1/jobs/{ids[0]}"), 409, "job_active")
         assert_error(c.post(f"/v1/jobs/{ids[0]}/retry"), 409, "job_not_retryable")
         r = c.post(f"/v1/jobs/{ids[0]}/cancel")  # nothing started: canceled at once

@@ -56,6 +56,10 @@ def test_serve_submit_and_stop_without_orphans(tmp_path: Path, videos: dict[str,
     try:
         kids = descendants(proc.pid)
         assert len(kids) >= 4  # redis, api, worker, reaper
+        # the children run with OpenCV's FFmpeg quiet (no "moov atom not found" chatter)
+        py = [k for k in kids if b"redis" not in Path(f"/proc/{k}/cmdline").read_bytes()]
+        envs = [Path(f"/proc/{k}/environ").read_bytes().split(b"\0") for k in py]
+        assert len(envs) >= 3 and all(b"OPENCV_FFMPEG_LOGLEVEL=-8" in e for e in envs)
         out = tmp_path / "out"
         sub = subprocess.run(
             [
@@ -91,6 +95,7 @@ def test_serve_submit_and_stop_without_orphans(tmp_path: Path, videos: dict[str,
             timeout=30,
         )
         assert bad.returncode == 1 and "not_a_video" in bad.stderr
+        assert bad.stderr.count("\n") == 1, bad.stderr  # one line, no traceback
         wrong = subprocess.run(
             [*DM4D, "submit", str(videos["good"]), "--server", url, "--api-key", "nope"],
             capture_output=True,
@@ -98,6 +103,7 @@ def test_serve_submit_and_stop_without_orphans(tmp_path: Path, videos: dict[str,
             timeout=30,
         )
         assert wrong.returncode == 1 and "unauthorized" in wrong.stderr
+        assert wrong.stderr.count("\n") == 1, wrong.stderr
         kids = descendants(proc.pid)
     finally:
         proc.send_signal(signal.SIGINT)  # Ctrl-C

@@ -81,6 +81,33 @@ def _write_usd(path: Path) -> None:
         del stage
 
 
+def _write_preview(video: Path, poster: Path, n: int = 24, size: int = 64) -> None:
+    """``DM4D_STUB_PREVIEW=1``: a real H.264 ``preview.mp4`` (a bar sweeping right, for
+    browser playback tests) and a ``poster.png``, as the export stage writes them."""
+    import av
+    import numpy as np
+    from PIL import Image
+
+    frames = []
+    for i in range(n):
+        img = np.full((size, size, 3), 255, np.uint8)
+        x = i * (size - 8) // max(n - 1, 1)
+        img[:, x : x + 8] = (30, 90, 200)
+        frames.append(img)
+    with fileio.atomic_path(video) as tmp:
+        c = av.open(str(tmp), "w", format="mp4", options={"movflags": "+faststart"})
+        s = c.add_stream("libx264", rate=12)
+        s.width, s.height, s.pix_fmt = size, size, "yuv420p"
+        for img in frames:
+            for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+        c.close()
+    with fileio.atomic_path(poster) as tmp:
+        Image.fromarray(frames[0]).save(tmp, format="PNG")
+
+
 def run_stage(
     job_dir: Path,
     stage: str,
@@ -136,6 +163,8 @@ def run_stage(
     (stage_dir / f"{stage}.json").write_text(json.dumps({"stage": stage, "steps": total}))
     if stage == "export":
         _write_usd(stage_dir / "result.usdc")
+        if os.environ.get("DM4D_STUB_PREVIEW") == "1":
+            _write_preview(stage_dir / "preview.mp4", stage_dir / "poster.png")
     _atomic_json(manifest, {**want, "seconds": time.monotonic() - t0, "finished_at": time.time()})
     ckpt_path.unlink(missing_ok=True)
     if sink is not None:

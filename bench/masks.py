@@ -17,10 +17,11 @@ Methods:
   background of the clip, two passes, hysteresis, soft edges; no GrabCut);
 - ``bgmodel_gc``: the same with GrabCut refinement; ``bgmodel_1pass``: one median pass only;
 - ``prompt``: ``pipeline.stages.prompt.prompt_masks(frames, box0, frame=0)`` (a box prompt on
-  frame 0), skipped with a note when that module cannot be imported; ``prompt_motion``: the
-  same with motion seeds on the prompt frame (``preprocess.prompt_motion``);
-  ``prompt_nobg``: without the still-camera background evidence
-  (``preprocess.prompt_background=false``).
+  frame 0, the default evidence: the temporal model with a still camera, the aligned model
+  of ``bgalign`` and its motion seeds where homographies explain a moving camera), skipped
+  with a note when that module cannot be imported; ``prompt_motion``: the same with motion
+  seeds forced on (``preprocess.prompt_motion``); ``prompt_nobg``: without any background
+  evidence or motion seeds (``preprocess.prompt_background=false``).
 
 Columns (JSON rows have all of them, one per scene x background x camera x method):
 ``iou_mean`` / ``iou_min`` over the frames, ``seconds`` (the method's time for the clip),

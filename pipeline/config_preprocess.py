@@ -56,13 +56,17 @@ class PreprocessConfig(_Section):
     prompt_frame: int = Field(0, ge=0, description="sampled frame the prompt is drawn on")
     prompt_background: bool = Field(
         True,
-        description="with a still camera, pixels the temporal background model calls object "
-        "are sure object for the prompt's GrabCut (keeps parts coloured like the background)",
+        description="background evidence for the prompt's GrabCut: with a still camera the "
+        "temporal model's object pixels are sure object (keeps parts coloured like the "
+        "background); with a moving camera whose background homographies explain, the "
+        "aligned model's background pixels are never sure object, and the prompt frame gets "
+        "motion seeds",
     )
     prompt_motion: bool = Field(
         False,
-        description="also seed the prompt frame's mask with pixels that move against the "
-        "background (helps objects coloured like it; off: a shaking real camera fools it)",
+        description="seed the prompt frame's mask with pixels that move against the "
+        "background even where the aligned background model does not hold (where it holds "
+        "they are on anyway; a shaking real camera fools them)",
     )
     still_px: float = Field(
         0.3,

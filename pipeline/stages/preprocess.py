@@ -232,12 +232,17 @@ def compute_masks(decoded: DecodedFrames, cfg: PreprocessConfig, progress=None) 
             res = prompt_mod.propagate_prompt(
                 frames,
                 prompt,
-                motion=cfg.prompt_motion,
+                motion=True if cfg.prompt_motion else None,  # off = where it holds
                 background=cfg.prompt_background,
                 still_px=cfg.still_px,
                 progress=progress,
             )
-            details.update(prompt_held=res.held, prompt_frame=prompt.frame)
+            details.update(
+                prompt_held=res.held,
+                prompt_frame=prompt.frame,
+                prompt_evidence=res.evidence,
+                prompt_motion_seeds=res.motion_seeds,
+            )
             return MaskChoice(res.alphas, "prompt", reason, None, details)
         case "matting":
             if not cfg.matting_model_path:

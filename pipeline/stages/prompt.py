@@ -16,7 +16,11 @@ sampled frames:
    median flow is refined instead (or kept as it is).
 
 With a clearly still camera the temporal background model (``bgmodel``) adds evidence:
-sure object pixels, and certain background where the object moved off.
+sure object pixels, and certain background where the object moved off. With a moving
+camera whose background the frame-to-frame homographies explain, the aligned model
+(``bgalign``) adds background evidence (never sure object, certain where the flow fails:
+the gap between two legs after they cross) and turns on the motion seeds of the prompt
+frame (pixels moving against the fitted background motion).
 
 Everything runs at a working scale (long side ``max_side`` px) and the masks are resized
 back. Coordinates are source pixels, ``x`` right and ``y`` down; a box is
@@ -36,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from pipeline.stages import bgmodel
+from pipeline.stages import bgalign, bgmodel
 from pipeline.stages.errors import PromptOutsideFrame
 from pipeline.stages.pixels import disk
 from pipeline.stages.prompt_key import (
@@ -60,6 +64,8 @@ class PromptResult:
     alphas: list[np.ndarray]  # float32 [H, W] per frame, 0/1
     held: list[int] = field(default_factory=list)  # frames whose refinement was rejected
     ious: list[float] = field(default_factory=list)  # refined vs warped, per frame (1 = key)
+    evidence: str = "none"  # background evidence used: still | aligned | none
+    motion_seeds: bool = False  # the prompt frame was seeded by motion
 
 
 def check_prompt(prompt: Prompt, width: int, height: int, n_frames: int | None = None) -> None:
@@ -112,15 +118,19 @@ def refine_frame(
     fg_model: np.ndarray | None = None,
     extra_fg: np.ndarray | None = None,
     extra_bg: np.ndarray | None = None,
+    not_sure: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """GrabCut on one frame from the trimap of a warped mask (working scale); with
-    ``fg_model`` the object's colour model is held at the prompt frame's."""
+    ``fg_model`` the object's colour model is held at the prompt frame's; ``not_sure``
+    pixels are never sure object (a moving camera's aligned background model)."""
     import cv2
 
     hard = warped > 0.5
     if not hard.any():
         return None
     sure_fg = ndimage.binary_erosion(hard, disk(band)) & consistent & (warped > 0.9)
+    if not_sure is not None:
+        sure_fg &= ~not_sure
     near = ndimage.binary_dilation(hard, disk(2 * band))
     gc = np.full(hard.shape, cv2.GC_BGD, np.uint8)
     gc[near] = cv2.GC_PR_BGD
@@ -248,13 +258,15 @@ def propagate_prompt(
     max_side: int = 480,
     min_iou: float = 0.75,
     max_area_change: float = 0.35,
-    motion: bool = False,
+    motion: bool | None = None,
     anchor: bool = True,
     background: bool = True,
     still_px: float = bgmodel.STILL_THRESHOLD_PX,
     progress=None,
 ) -> PromptResult:
-    """Key-frame GrabCut + flow propagation with per-frame refinement; see the module doc."""
+    """Key-frame GrabCut + flow propagation with per-frame refinement; see the module doc.
+    ``motion``: motion seeds on the prompt frame; None: where the aligned background
+    model holds there (``background`` on and a moving camera)."""
     import cv2
 
     if not frames:
@@ -273,12 +285,15 @@ def propagate_prompt(
     ]
     k = prompt.frame
     masks: list[np.ndarray | None] = [None] * len(frames)
+    evidence = still_evidence(small, still_px) if background else None
+    moving = bgalign.aligned_background_masks(small) if background and evidence is None else None
+    if motion is None:
+        motion = moving is not None and moving.holds(k)
     seeds = None
     if motion and prompt.box is not None and len(frames) > 1:
         x0, y0, x1, y1 = prompt.box
         rect = (int(x0 * s), int(y0 * s), int(np.ceil(x1 * s)), int(np.ceil(y1 * s)))
         seeds = motion_seeds(small[k], small[k + 1 if k + 1 < len(frames) else k - 1], rect)
-    evidence = still_evidence(small, still_px) if background else None
     if evidence is not None:
         sure = [ndimage.binary_erosion(e, disk(2)) for e in evidence]
         seeds = sure[k] if seeds is None else seeds | sure[k]
@@ -303,9 +318,11 @@ def propagate_prompt(
             band = max(2, int(round(0.04 * np.sqrt(area))))
             extra = sure[t] if evidence is not None else None
             not_obj = None if evidence is None else ~ndimage.binary_dilation(evidence[t], disk(2))
+            if moving is not None:
+                not_obj = moving.background[t]
             refined = refine_frame(
                 small[t], warped, consistent, band, fg_model=fg_model, extra_fg=extra,
-                extra_bg=not_obj,
+                extra_bg=not_obj, not_sure=None if moving is None else not_obj,
             )  # fmt: skip
             iou = _iou(refined, hard) if refined is not None else 0.0
             ious[t] = iou
@@ -320,6 +337,7 @@ def propagate_prompt(
                 again = refine_frame(
                     small[t], moved.astype(np.float32), np.ones_like(moved), band,
                     fg_model=fg_model, extra_fg=extra, extra_bg=not_obj,
+                    not_sure=None if moving is None else not_obj,
                 )  # fmt: skip
                 if _accept(again, moved, area, min_iou, max_area_change):
                     masks[t] = again
@@ -340,4 +358,5 @@ def propagate_prompt(
         out.append(a)
     if held:
         log.info("prompt propagation rejected the refinement on frames %s", sorted(held))
-    return PromptResult(out, sorted(held), ious)
+    used = "still" if evidence is not None else "aligned" if moving is not None else "none"
+    return PromptResult(out, sorted(held), ious, used, bool(motion))

@@ -46,6 +46,24 @@ def test_box_prompt_masks_match_the_truth(scene, background, moving, target):
     assert all(a.shape == clip.masks[0].shape and a.dtype == np.float32 for a in res.alphas)
 
 
+def test_a_panning_camera_gets_the_aligned_background_evidence():
+    """swing over bigbuckbunny's pan: green legs on grass, the gap between them filled by
+    box GrabCut (0.74 without the evidence); the aligned model's background and the motion
+    seeds it turns on keep the gap open (0.90 measured; bench/masks.py)."""
+    clip = composite_clip(  # bench/masks.py's clip (its travel and coverage)
+        "swing", "bigbuckbunny", n_frames=16, moving_background=True, travel=0.45, coverage=0.10
+    )
+    res = propagate_prompt(clip.frames, Prompt(box=clip.box0))
+    assert res.evidence == "aligned" and res.motion_seeds
+    plain = propagate_prompt(clip.frames, Prompt(box=clip.box0), background=False)
+    assert plain.evidence == "none" and not plain.motion_seeds
+    with_ev, without = (
+        np.mean(_ious(res.alphas, clip.masks)),
+        np.mean(_ious(plain.alphas, clip.masks)),
+    )
+    assert with_ev >= 0.85 and with_ev > without + 0.1, (with_ev, without)
+
+
 def test_points_only_and_a_later_prompt_frame():
     clip = composite_clip("bend", "carphone_pristine", n_frames=8, moving_background=False)
     res = propagate_prompt(clip.frames, Prompt(box=_bbox(clip.masks[3]), frame=3))

@@ -93,6 +93,25 @@ def test_bad_inputs_exit_2_with_their_code(tmp_path, capsys):
     assert "[bad_job_folder]" in capsys.readouterr().err
 
 
+def test_a_truncated_video_is_one_coded_line_without_decoder_chatter(tmp_path, video):
+    """FFmpeg inside OpenCV prints ``moov atom not found`` straight to fd 2 (no Python
+    capture sees it), so this runs the CLI as a process and reads its real stderr."""
+    src = tmp_path / "clip.mp4"
+    si = _stage_inputs()
+    imgs, _ = si.frames(6, 96, 120)
+    whole = si.write_cv2_video(src, imgs, "mp4v").read_bytes()
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(whole[: len(whole) // 2])  # the moov atom is at the end: lost
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_FFMPEG_LOGLEVEL"}
+    res = subprocess.run(
+        [*CLI, "run", str(cut), "--out", str(tmp_path / "j"), "--quiet"],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert res.returncode == 2
+    assert "[unreadable_input]" in res.stderr
+    assert "moov atom" not in res.stderr and "@ 0x" not in res.stderr, res.stderr
+
+
 def test_until_coarse_writes_the_job_folder(tmp_path, capsys, video):
     out = tmp_path / "job"
     assert main(["run", str(video), "--out", str(out), "--until", "coarse", *SMALL]) == 0

@@ -217,9 +217,20 @@ def _pyav_has_alpha(path: Path) -> bool:
         return False
 
 
+def _quiet_decoders() -> None:
+    """Keep FFmpeg's own log lines (``moov atom not found``) off the terminal: a file we
+    cannot read becomes one coded error (``unreadable_input``), not decoder chatter.
+    OpenCV reads ``OPENCV_FFMPEG_LOGLEVEL`` when it first opens a file (PyAV logs nothing
+    by default); a level the user set wins."""
+    import os
+
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
+
 def _read_cv2(path: Path, n_frames: int, limits: DecodeLimits) -> DecodedFrames:
     import cv2
 
+    _quiet_decoders()
     cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():

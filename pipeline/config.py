@@ -27,8 +27,10 @@ STAGES: tuple[StageName, ...] = get_args(StageName)
 class CoarseConfig(_Section):
     """Coarse mesh from the reference frame."""
 
-    method: Literal["inflate", "provided"] = Field(
-        "inflate", description="inflate the silhouette, or load coarse.mesh_path"
+    method: Literal["inflate", "provided", "gaussians"] = Field(
+        "inflate",
+        description="inflate the silhouette, load coarse.mesh_path, or the paper's route: "
+        "free 3D Gaussians -> SuGaR regularisers -> Poisson mesh (docs/pipeline.md §2.2)",
     )
     mesh_path: str | None = Field(None, description="OBJ/PLY/GLB file for method=provided")
     grid: int = Field(80, ge=16, le=1024, description="marching-cubes cells across the object")
@@ -44,14 +46,137 @@ class CoarseConfig(_Section):
         "(quadric error) keeps the shape with fewer faces but leaves body-long needle "
         "triangles on cylinders (docs/tracks.md §6)",
     )
+    # method = gaussians (pipeline/stages/coarse_gaussians.py)
+    guidance: Literal["none", "zero123"] = Field(
+        "none",
+        description="SDS guidance on novel views of the Gaussians (none = reference view "
+        "only, the unseen back is unconstrained; zero123 is not wired into this stage yet)",
+    )
+    gs_steps: int = Field(600, ge=0, le=100_000, description="Adam steps (paper 3000)")
+    gs_init: int = Field(
+        4000, ge=16, le=1_000_000, description="random Gaussians in the bounding sphere at start"
+    )
+    gs_max: int = Field(
+        8000, ge=16, le=10_000_000, description="densification stops adding at this count"
+    )
+    gs_densify_every: int = Field(
+        100, ge=1, le=100_000, description="steps between densify-and-prune rounds (paper 100)"
+    )
+    gs_densify_until: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="fraction of the steps with densification (paper 1500 of 3000); the "
+        "SuGaR regularisers run after it",
+    )
+    gs_densify_fraction: float = Field(
+        0.2, gt=0, le=1, description="share of the Gaussians cloned or split per round"
+    )
+    gs_w_rgb: float = Field(1000.0, ge=0, description="reference RGB L2 weight (paper 1000)")
+    gs_w_mask: float = Field(500.0, ge=0, description="reference mask L2 weight (paper 500)")
+    gs_w_prior: float = Field(
+        100.0,
+        ge=0,
+        description="weight of a silhouette prior for what one view cannot see (not in the "
+        "paper): the front's depth from the inflation height field and a mirrored back "
+        "(mask and depth from the opposite view), as inflate assumes; without guidance "
+        "nothing else fixes the depth (0 = off)",
+    )
+    gs_w_entropy: float = Field(
+        1.0, ge=0, description="SuGaR binary-opacity (entropy) regulariser weight"
+    )
+    gs_w_density: float = Field(1.0, ge=0, description="SuGaR density regulariser weight")
+    gs_prune_opacity: float = Field(
+        0.5, gt=0, lt=1, description="Gaussians below this opacity are dropped before meshing"
+    )
+    gs_novel_views: int = Field(
+        1, ge=1, le=64, description="novel views rendered per step for the guidance term"
+    )
+    poisson_grid: int = Field(
+        64, ge=16, le=512, description="screened-Poisson grid cells across the object"
+    )
+    backend: Literal["auto", "cpu", "reference", "cuda"] = Field(
+        "auto", description="renderer backend of method=gaussians"
+    )
 
 
-class RefineConfig(_Section):
+def _unit_interval(v: tuple[float, float] | None, info: ValidationInfo):
+    if v is not None and not 0.0 <= v[0] <= v[1] <= 1.0:
+        raise ValueError(f"{info.field_name} must satisfy 0 <= low <= high <= 1, got {list(v)}")
+    return v
+
+
+class GuidanceConfig(_Section):
+    """The diffusion model behind ``guidance = zero123`` (docs/guidance.md), read only by a
+    stage whose guidance is not ``none`` (and then part of that stage's hash)."""
+
+    model_path: str | None = Field(
+        None,
+        description="local folder of a Zero123-XL or Stable-Zero123 model in the diffusers "
+        "layout (docs/guidance.md §1); nothing is ever downloaded",
+    )
+    embedding: Literal["auto", "zero123", "stable_zero123"] = Field(
+        "auto",
+        description="camera embedding: zero123 [dpolar, sin daz, cos daz, dradius] or "
+        "stable_zero123 [dpolar, sin daz, cos daz, polar of the input view]; auto = "
+        "stable_zero123 when the folder's name contains 'stable'",
+    )
+    precision: Literal["auto", "fp16", "fp32"] = Field(
+        "auto", description="model weights: auto = fp16 on CUDA, fp32 on CPU"
+    )
+    gradient_checkpointing: bool = Field(
+        False, description="recompute the VAE encoder in the backward pass (less GPU memory)"
+    )
+    elevation_range: tuple[float, float] = Field(
+        (-10.0, 80.0), description="novel-view elevations, uniform (degrees; the authors' -10..80)"
+    )
+    azimuth_range: tuple[float, float] = Field(
+        (-180.0, 180.0), description="novel-view azimuths, uniform (degrees)"
+    )
+
+    @field_validator("elevation_range", "azimuth_range")
+    @classmethod
+    def _ordered(cls, v: tuple[float, float], info: ValidationInfo) -> tuple[float, float]:
+        if not v[0] <= v[1]:
+            raise ValueError(f"{info.field_name} must be (low, high) with low <= high")
+        if info.field_name == "elevation_range" and not (-90 < v[0] and v[1] < 90):
+            raise ValueError("elevation_range must lie inside (-90, 90)")
+        return v
+
+
+class _SdsSettings(_Section):
+    """The SDS term's settings, shared by refine and dynamic (used when guidance != none)."""
+
+    w_sds: float = Field(0.1, ge=0, description="weight of the SDS term (paper 0.1)")
+    guidance_scale: float = Field(
+        3.5, ge=0, le=100, description="classifier-free guidance scale (the authors' 3.5)"
+    )
+    sds_views: int = Field(4, ge=1, le=64, description="random novel views per step")
+    sds_t_range: tuple[float, float] = Field(
+        (0.02, 0.2),
+        description="diffusion timesteps drawn, as fractions of the model's training steps "
+        "(the authors' refine config 0.02-0.2)",
+    )
+    sds_t_range_end: tuple[float, float] | None = Field(
+        None, description="timestep range at the end of the annealing (None = constant)"
+    )
+    sds_anneal: tuple[float, float] = Field(
+        (0.0, 1.0),
+        description="fractions of the steps between which the timestep range moves linearly "
+        "from sds_t_range to sds_t_range_end",
+    )
+
+    _t_ranges = field_validator("sds_t_range", "sds_t_range_end", "sds_anneal")(_unit_interval)
+
+
+class RefineConfig(_SdsSettings):
     """Static SuGaR refinement of the coarse mesh with surface-bound Gaussians."""
 
     steps: int = Field(200, ge=0, le=100_000, description="Adam steps (paper 2000)")
     guidance: Literal["none", "zero123"] = Field(
-        "none", description="SDS guidance (none = reference view only; zero123 not built yet)"
+        "none",
+        description="SDS guidance on random novel views (none = reference view only; zero123 "
+        "needs guidance.model_path, docs/guidance.md)",
     )
     w_rgb: float = Field(1000.0, ge=0, description="reference RGB L2 weight (paper 1000)")
     w_mask: float = Field(500.0, ge=0, description="reference mask L2 weight (paper 500)")
@@ -111,7 +236,7 @@ class TracksConfig(_Section):
     max_tracks: int = Field(20_000, ge=1, le=1_000_000, description="cap on tracks")
 
 
-class DynamicConfig(_Section):
+class DynamicConfig(_SdsSettings):
     """Dynamic stage (paper §3.3, docs/dynamic.md): appearance frozen, only motion learns.
 
     Defaults are the CPU ``preview`` values; ``paper`` sets the paper's (see ``_PAPER``).
@@ -193,7 +318,20 @@ class DynamicConfig(_Section):
     )
     # losses
     guidance: Literal["none", "zero123"] = Field(
-        "none", description="SDS guidance on novel views (none = off; zero123 not built yet)"
+        "none",
+        description="SDS guidance on novel views of each sampled frame, conditioned on that "
+        "frame (none = off; zero123 needs guidance.model_path, docs/guidance.md)",
+    )
+    guidance_scale: float = Field(
+        3.0, ge=0, le=100, description="classifier-free guidance scale (the authors' 3.0)"
+    )
+    sds_views: int = Field(
+        2, ge=1, le=64, description="random novel views per sampled frame (paper 2)"
+    )
+    sds_t_range: tuple[float, float] = Field(
+        (0.02, 0.5),
+        description="diffusion timesteps drawn, as fractions of the model's training steps "
+        "(the authors' dynamic config 0.02-0.5)",
     )
     w_ref: float = Field(
         1000.0,
@@ -367,14 +505,17 @@ class PipelineConfig(_Section):
     tracks: TracksConfig = TracksConfig()
     dynamic: DynamicConfig = DynamicConfig()
     export: ExportConfig = ExportConfig()
+    guidance: GuidanceConfig = GuidanceConfig()
 
     def stage_hash(self, stage: StageName) -> str:
         """Hash of the settings that affect ``stage`` (its section plus the globals)."""
-        payload = {
-            "seed": self.seed,
-            "stage": stage,
-            "section": getattr(self, stage).model_dump(mode="json"),
-        }
+        section = getattr(self, stage).model_dump(mode="json")
+        payload = {"seed": self.seed, "stage": stage, "section": section}
+        if section.get("guidance", "none") != "none":
+            payload["guidance"] = self.guidance.model_dump(mode="json")
+        elif isinstance(getattr(self, stage), _SdsSettings):
+            for key in _SdsSettings.model_fields:  # unused without guidance: hashes stay
+                section.pop(key)
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
     def with_overrides(self, assignments: list[str] | dict[str, Any]) -> PipelineConfig:
@@ -453,6 +594,10 @@ _PAPER: dict[str, Any] = {
     "preprocess.n_frames": 32,
     "coarse.grid": 192,
     "coarse.target_faces": 20_000,
+    "coarse.gs_steps": 3000,
+    "coarse.gs_init": 5000,
+    "coarse.gs_max": 100_000,
+    "coarse.poisson_grid": 128,
     "refine.steps": 2000,
     # The reference implementation's static refine (sugar_static_refine.yaml): constant lrs.
     "refine.lr_verts": 4.8e-4,

@@ -6,7 +6,9 @@ each vertex's projection, which for vertices hidden behind the front surface is 
 of the front point on the same ray (a mirrored fill). ``provided``: a user mesh file
 (OBJ/PLY/GLB) loaded with trimesh, normalised into the radius-``object_radius`` sphere,
 oriented outwards and decimated to ``target_faces``; its own vertex colours are kept, else
-they are projected from the reference frame the same way.
+they are projected from the reference frame the same way. ``gaussians``: the paper's route,
+free 3D Gaussians fitted to the reference view (plus SDS when a guidance model is given)
+and meshed by screened Poisson reconstruction (``pipeline.stages.coarse_gaussians``).
 """
 
 from __future__ import annotations
@@ -25,9 +27,10 @@ from pipeline.conventions.cameras import OrbitCamera
 from pipeline.geometry import remesh
 from pipeline.geometry.inflate import InflateError, inflate_silhouette
 from pipeline.geometry.projection import mask_iou, mesh_silhouette, sample_vertex_colors
+from pipeline.stages import coarse_gaussians
 from pipeline.stages.artifacts import CoarseResult, PreprocessResult, load_coarse, save_coarse
 from pipeline.stages.context import StageContext, StageInterrupted
-from pipeline.stages.errors import BadMeshFile, CoarseMeshFailed
+from pipeline.stages.errors import BadMeshFile, CoarseMeshFailed, GuidanceUnavailable
 from pipeline.structures import TriMesh
 
 log = logging.getLogger(__name__)
@@ -118,8 +121,20 @@ def provided_mesh(
     return v, f, colors
 
 
-def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> CoarseResult:
+def run(
+    config: PipelineConfig,
+    ctx: StageContext,
+    inputs: Inputs,
+    *,
+    novel_view_loss: coarse_gaussians.NovelViewLoss | None = None,
+) -> CoarseResult:
+    """The coarse mesh; ``novel_view_loss`` (an SDS term) joins ``method=gaussians``'s
+    training when given."""
     cfg = config.coarse
+    if cfg.method == "gaussians" and cfg.guidance != "none" and novel_view_loss is None:
+        raise GuidanceUnavailable(
+            f"coarse.guidance {cfg.guidance!r} is not available in this build; use 'none'"
+        )
     pre = inputs.preprocess
     cam = pre.camera
     rgb0 = pre.frames.rgb[0]
@@ -156,6 +171,8 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> CoarseResu
                 decimation=cfg.decimation,
             )
             info = {"source": str(cfg.mesh_path)}
+        case "gaussians":
+            v, f, colors, info = coarse_gaussians.gaussian_mesh(config, ctx, pre, novel_view_loss)
     if ctx.should_stop():
         raise StageInterrupted(ctx.stage, 0)
     sil = mesh_silhouette(v, f, cam)

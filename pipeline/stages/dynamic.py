@@ -11,8 +11,10 @@ minimises
 
 (means over the sampled frames; ARAP with rest cotangent weights and the skinning
 rotations R_v; NC' the normal consistency of the deformed mesh scaled by
-(normal_edge_ref / mean rest edge)², see ``DynamicConfig``). The SDS term needs a guidance
-model and is off with ``guidance = "none"``.
+(normal_edge_ref / mean rest edge)², see ``DynamicConfig``). With ``guidance = "zero123"``
+it adds ``w_sds · SDS`` (paper 0.1) on ``sds_views`` random views (paper 2) of each sampled
+frame, conditioned on that frame's image (``pipeline.stages.sds``, docs/guidance.md); with
+``"none"`` (the default) there is no such term.
 
 The deformation graph is built once on the refined mesh and cached in ``graph.npz`` (keyed
 by the mesh digest and the graph config, so variants that change only the skinning or the
@@ -73,8 +75,9 @@ from pipeline.stages.dynamic_objective import (
     relift_steps,
     sample_frames,
 )
-from pipeline.stages.errors import DynamicStageError, GuidanceUnavailable
+from pipeline.stages.errors import DynamicStageError
 from pipeline.stages.refine import resolve_device
+from pipeline.stages.sds import load_sds
 from pipeline.stages.tracks import TracksResult
 from pipeline.structures import Gaussians, TriMesh
 
@@ -128,17 +131,14 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRes
 
 def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicResult:
     cfg = config.dynamic
-    if cfg.guidance != "none":
-        raise GuidanceUnavailable(
-            f"dynamic.guidance {cfg.guidance!r} is not available in this build; use 'none'"
-        )
     pre, ref = inputs.preprocess, inputs.refine
+    device = resolve_device(config.device)
+    sds = load_sds(config, "dynamic", device)
     if ref.mesh.n_verts < cfg.k + 1:
         raise DynamicStageError(
             f"the refined mesh has {ref.mesh.n_verts} vertices; dynamic.k = {cfg.k} needs "
             f"at least {cfg.k + 1}"
         )
-    device = resolve_device(config.device)
     np_rng = np.random.default_rng(config.seed)
     torch_gen = torch.Generator().manual_seed(config.seed)
     t_start = time.perf_counter()
@@ -151,6 +151,9 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
     ctx.log(f"graph: {len(graph.node_vertex)} nodes, k={cfg.k}, {graph.metric} ({how})")
     rest = RestModel(ref, graph, cfg, device)
     objective = Objective(rest, pre, cfg, device, inputs.tracks)
+    cond = None if sds is None else sds.condition(pre.frames.rgb, objective.camera)  # per frame
+    if sds is not None:
+        ctx.log(sds.describe())
     if objective.tracks is not None:
         ctx.log(f"track loss on {objective.tracks.n} lifted tracks")
     T = pre.frames.n_frames
@@ -217,7 +220,13 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
             )
         idx = sample_frames(np_rng, frame_window(step, total, T, cfg), cfg.frames_per_step)
         opt.zero_grad(set_to_none=True)
-        loss, terms, rgb = objective(net, idx)
+        novel = None
+        if sds is not None:
+            kw = {"step": step, "total": total, "rng": np_rng, "generator": torch_gen}
+            novel = lambda scenes, i, kw=kw: sds(  # frame i's own condition row
+                scenes, cond.rows(i.tolist()), backend=cfg.backend, **kw
+            )
+        loss, terms, rgb = objective(net, idx, novel)
         loss.backward()
         opt.step()
         ctx.step_done(

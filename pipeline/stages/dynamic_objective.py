@@ -195,7 +195,9 @@ class Objective:
         sk, _ = self.rest.deform(net, self.times[sel])
         tt.relift({s: sk.verts[j] for j, s in enumerate(starts)})
 
-    def __call__(self, net: DeformationNetwork, idx: np.ndarray):
+    def __call__(self, net: DeformationNetwork, idx: np.ndarray, novel=None):
+        """The step's loss at frames ``idx``; ``novel(scenes, idx)``, when given, is the SDS
+        term of the deformed Gaussians of those frames (one scene per frame)."""
         cfg, rest = self.cfg, self.rest
         sel = torch.as_tensor(idx, dtype=torch.long, device=self.times.device)
         shape = rest.rest_shape()
@@ -248,6 +250,10 @@ class Objective:
                 mean_dz = dz.mean(-1)  # [F]: the whole object's drift along the view axis
                 terms["depth_mean"] = (mean_dz * mean_dz).mean() / self.radius**2
                 total = total + cfg.w_depth_mean * terms["depth_mean"]
+        if novel is not None:
+            scenes = [rest.frame_gaussians(dg, j) for j in range(len(idx))]
+            terms["sds"] = novel(scenes, idx)
+            total = total + cfg.w_sds * terms["sds"]
         if rest.rest_depth is not None:
             dv = rest_v - rest.verts
             terms["rest_depth"] = (dv * dv).sum(-1).mean() / self.radius**2

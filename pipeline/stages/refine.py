@@ -4,9 +4,10 @@
 attribute (in-plane angle, two log-scales, opacity logit, RGB colour) are optimised jointly
 with Adam against the reference frame: ``w_rgb * L2(rgb) + w_mask * L2(alpha, mask)`` (the
 paper's 1000 / 500), plus ``w_normal * normal consistency`` and
-``w_laplacian * Laplacian / mean edge length`` so the unseen back stays smooth. The SDS
-term (paper weight 0.1; its config key comes with the guidance model) is off with
-``guidance = "none"``.
+``w_laplacian * Laplacian / mean edge length`` so the unseen back stays smooth. With
+``guidance = "zero123"`` it adds ``w_sds * SDS`` (paper 0.1) on ``sds_views`` random views
+conditioned on the reference frame (``pipeline.stages.sds``, docs/guidance.md); with
+``"none"`` (the default) there is no such term.
 
 Checkpoints (every ``checkpoint_every`` steps, and when asked to stop) hold the parameters,
 the Adam state, the RNG states and the step; a resumed run continues from them.
@@ -57,7 +58,8 @@ from pipeline.stages.context import (
     restore_rng_state,
     rng_state,
 )
-from pipeline.stages.errors import DeviceUnavailable, GuidanceUnavailable
+from pipeline.stages.errors import DeviceUnavailable
+from pipeline.stages.sds import load_sds
 from pipeline.structures import SurfaceGaussians, TriMesh
 
 log = logging.getLogger(__name__)
@@ -111,7 +113,8 @@ class _Problem:
         )
         return sg, surface_gaussians_to_gaussians(p["verts"], self.faces, sg)
 
-    def losses(self, p: dict[str, torch.Tensor], sg0: SurfaceGaussians):
+    def losses(self, p: dict[str, torch.Tensor], sg0: SurfaceGaussians, novel=None):
+        """The step's loss; ``novel(gaussians)``, when given, is the SDS term."""
         cfg = self.cfg
         _, g = self.gaussians(p, sg0)
         out = render(g, self.camera, background=(1.0, 1.0, 1.0), backend=self.backend)
@@ -128,6 +131,9 @@ class _Problem:
             + cfg.w_normal * terms["normal"]
             + cfg.w_laplacian * terms["laplacian"]
         )
+        if novel is not None:
+            terms["sds"] = novel(g)
+            total = total + cfg.w_sds * terms["sds"]
         return total, terms, out
 
 
@@ -145,15 +151,15 @@ def _map_tensors(sg: SurfaceGaussians, fn: Callable[[torch.Tensor], torch.Tensor
 
 def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> RefineResult:
     cfg = config.refine
-    if cfg.guidance != "none":
-        raise GuidanceUnavailable(
-            f"refine.guidance {cfg.guidance!r} is not available in this build; use 'none'"
-        )
     device = resolve_device(config.device)
+    sds = load_sds(config, "refine", device)
     np_rng = np.random.default_rng(config.seed)
     torch_gen = torch.Generator().manual_seed(config.seed)
     coarse = inputs.coarse.mesh
     prob = _Problem(cfg, inputs.preprocess, coarse, device)
+    cond = None if sds is None else sds.condition(inputs.preprocess.frames.rgb[:1], prob.camera)
+    if sds is not None:
+        ctx.log(sds.describe())
     sg0 = bind_surface_gaussians(
         TriMesh(coarse.verts.float(), coarse.faces, coarse.vert_colors),
         opacity=cfg.opacity_init,
@@ -223,7 +229,11 @@ def run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> RefineResu
         for group in opt.param_groups:
             group["lr"] = base_lr[group["name"]] * lr_factor(step, total, cfg.lr_final_factor)
         opt.zero_grad(set_to_none=True)
-        loss, terms, out = prob.losses(params, sg0)
+        novel = None
+        if sds is not None:
+            kw = {"step": step, "total": total, "rng": np_rng, "generator": torch_gen}
+            novel = lambda g, kw=kw: sds([g], cond, backend=prob.backend, **kw)
+        loss, terms, out = prob.losses(params, sg0, novel)
         loss.backward()
         opt.step()
         ctx.step_done(

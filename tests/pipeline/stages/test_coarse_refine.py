@@ -100,10 +100,10 @@ def test_refine_resume_matches_a_straight_run(done_job, tmp_path):
     torch.testing.assert_close(a.gaussians.colors, b.gaussians.colors, atol=1e-4, rtol=0)
 
 
-def test_guidance_is_not_available_yet(done_job, tmp_path):
+def test_guidance_without_a_model_folder_is_unavailable(done_job, tmp_path):
     job, _ = done_job
     cfg = preset().with_overrides([*SMALL, "refine.guidance=zero123"])
-    with pytest.raises(GuidanceUnavailable, match="not available") as e:
+    with pytest.raises(GuidanceUnavailable, match="guidance.model_path is not set") as e:
         refine.run(cfg, None, refine.Inputs(None, None))  # type: ignore[arg-type]
     assert e.value.code == "guidance_unavailable"
 

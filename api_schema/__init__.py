@@ -2,9 +2,11 @@
 
 Owns the pydantic models that the service serves and the worker writes (job options,
 public job records, events as one discriminated union, artifacts, error bodies) and the
-Redis key names, record codec and Lua scripts both sides use (``store``). Import
-direction: this package imports nothing of ours (no pipeline, service or worker) and no
-Redis client; ``service`` and ``worker`` both import it.
+Redis key names, record codec and Lua scripts both sides use (``store``), and the
+artifact store interface with its folder and S3 backends (``blobstore``; boto3 is imported
+only when an S3 store is opened). Import direction: this package imports nothing of ours
+(no pipeline, service or worker) and no Redis client; ``service`` and ``worker`` both
+import it.
 """
 
 from api_schema.errors import ErrorBody, ErrorCode, ErrorInfo

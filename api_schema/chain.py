@@ -9,9 +9,18 @@ module loads no Redis client.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 PREFIX = "dm4d"
+
+Capability = Literal["cpu", "gpu"]
+CAPABILITIES: tuple[Capability, ...] = ("cpu", "gpu")
+
+
+def queue_name(base: str, capability: str) -> str:
+    """The RQ queue of a capability: ``<base>`` for cpu (the one queue of a single-host
+    deployment, unchanged), ``<base>-gpu`` for gpu."""
+    return base if capability == "cpu" else f"{base}-{capability}"
 
 
 def rq_job_id(job_id: str, generation: int, stage: str) -> str:

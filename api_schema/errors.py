@@ -57,6 +57,7 @@ class ErrorCode(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
     # server side
     internal_error = "internal_error"
     not_ready = "not_ready"
+    no_capable_worker = "no_capable_worker"
     # job failures (JobPublic.error.code; never an HTTP status)
     stage_failed = "stage_failed"
     stage_unavailable = "stage_unavailable"
@@ -102,6 +103,7 @@ ERROR_STATUS: dict[ErrorCode, int] = {
     ErrorCode.too_many_auth_failures: 429,
     ErrorCode.internal_error: 500,
     ErrorCode.not_ready: 503,
+    ErrorCode.no_capable_worker: 503,
 }
 
 

@@ -12,9 +12,11 @@ objective's: on a finished static job of the twist scene it evaluates, for a few
 - ``free/truth``: the same optimisation started at the ground truth;
 
 and prints per row the loss (the stage's weighted total and its reference RGB / mask /
-ARAP terms), the reference-view PSNR of that frame, the Chamfer distance of the deformed
-mesh to the ground-truth mesh of the frame (ground-truth units) and the turn of the top
-quarter of the bar about its axis (degrees; the truth turns it by up to 180).
+ARAP / track terms, unweighted, and below them the other terms the stage adds: strain,
+volume, depth-mean, normal consistency, ...), the reference-view PSNR of that frame, the
+Chamfer distance of the deformed mesh to the ground-truth mesh of the frame (ground-truth
+units) and the turn of the top quarter of the bar about its axis (degrees; the truth turns
+it by up to 180).
 
 If ``free/rest`` reaches a lower loss than ``truth`` without turning, the objective itself
 prefers the wrong motion and no optimiser can fix it: the one reference view does not see
@@ -40,6 +42,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+MAIN_TERMS = ("ref", "mask", "arap", "track")  # the printed columns; the rest on a line below
 
 
 def _top_turn_deg(rest: np.ndarray, moved: np.ndarray, axis_up: int = 1) -> float:
@@ -147,7 +151,8 @@ def main() -> int:
         src = int(pre.record.frame_indices[frame])
         return {
             "loss": float(loss),
-            **{k: float(terms[k]) for k in ("ref", "mask", "arap", "track") if k in terms},
+            **{k: float(v) for k, v in terms.items() if k in MAIN_TERMS},
+            "other_terms": {k: float(v) for k, v in terms.items() if k not in MAIN_TERMS},
             "psnr": float(psnr(out.rgb, objective.target_rgb[frame])),
             "chamfer": chamfer(wm.to_source(v), faces, truth.verts[src], truth.faces),
             "top_turn_deg": _top_turn_deg(rest_v, v),
@@ -190,6 +195,9 @@ def main() -> int:
                 f"{row['chamfer']:8.4f} {row['top_turn_deg']:8.1f}",
                 flush=True,
             )
+            if row["other_terms"]:
+                rest_terms = "  ".join(f"{k} {v:.3g}" for k, v in row["other_terms"].items())
+                print(f"{'':>17} unweighted: {rest_terms}")
         print(f"      (true top turn {true_turn:.1f} deg; {time.perf_counter() - t0:.0f} s)")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))

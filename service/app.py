@@ -196,8 +196,13 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
             return RedirectResponse("/dashboard")
 
         @app.get("/dashboard", include_in_schema=False)
+        @app.get("/dashboard/jobs/{job_id}", include_in_schema=False)  # the page's router
         async def dashboard() -> FileResponse:
             return FileResponse(DASHBOARD_DIR / "index.html", media_type="text/html")
+
+        @app.get("/favicon.ico", include_in_schema=False)
+        async def favicon() -> FileResponse:
+            return FileResponse(DASHBOARD_DIR / "favicon.svg", media_type="image/svg+xml")
 
     app.add_middleware(_OptionsMiddleware, api=app)
     if settings.cors_origins:

@@ -13,9 +13,11 @@ from fastapi import APIRouter, Depends, Header, Request, Response
 from api_schema import ArtifactList, ArtifactPublic
 from api_schema.errors import ErrorCode
 from api_schema.store import JobRecord
+from service.blobs import send_blob
 from service.errors import ApiError
 from service.jobs_api import OwnedJob, State, error_responses
 from service.ranges import file_response
+from service.state import AppState
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -76,6 +78,25 @@ class Conditional:
     range: str | None
     if_none_match: str | None
     if_range: str | None
+
+    async def serve(
+        self, st: AppState, job_id: str, name: str, art: ArtifactPublic, filename: str
+    ) -> Response:
+        """Artifact ``name`` of the job from wherever the store keeps it."""
+        remote = await send_blob(
+            st,
+            job_id,
+            name,
+            art,
+            filename,
+            method=self.method,
+            range_header=self.range,
+            if_none_match=self.if_none_match,
+            if_range=self.if_range,
+        )
+        if remote is not None:
+            return remote
+        return self.send(resolve_artifact(st.settings.jobs_dir, job_id, name), art, filename)
 
     def send(self, path: Path, art: ArtifactPublic, filename: str) -> Response:
         """The file (or its part, its headers, a 304) for this request."""
@@ -142,5 +163,4 @@ async def download_artifact(name: str, rec: OwnedJob, st: State, dl: Download) -
     if art is None:
         check_artifact_name(name)
         raise gone_or_missing(rec, name)
-    path = resolve_artifact(st.settings.jobs_dir, rec.id, name)
-    return dl.send(path, art, f"{rec.id}-{name.replace('/', '-')}")
+    return await dl.serve(st, rec.id, name, art, f"{rec.id}-{name.replace('/', '-')}")

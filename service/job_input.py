@@ -15,7 +15,9 @@ from pydantic import ValidationError
 from api_schema import JobOptions
 from api_schema.errors import ErrorCode
 from api_schema.jobs import model_registry_names, suggest_option
-from service.disk import Quota, folders_bytes, private_dir
+from service import queueing
+from service.blobs import owner_bytes
+from service.disk import Quota, private_dir
 from service.errors import ApiError
 from service.probe import ProbeLimits, ProbeResult, unpack_frames
 from service.state import AppState
@@ -88,6 +90,22 @@ def check_prompt(opts: JobOptions, width: int | None, height: int | None) -> Non
         )
 
 
+async def check_capable_worker(st: AppState, opts: JobOptions) -> None:
+    """With ``require_gpu_worker``: 503 for a job that needs a GPU while no worker serves
+    the gpu queue (without it such a job waits there until one comes)."""
+    s = st.settings
+    if not s.require_gpu_worker:
+        return
+    gpu = [x for x in stages_for(opts, st) if s.capability(opts.preset, x) == "gpu"]
+    if gpu and await run_in_threadpool(queueing.serving_workers, st.rq, s, "gpu") == 0:
+        raise ApiError(
+            ErrorCode.no_capable_worker,
+            f"the {opts.preset!r} preset needs a GPU worker and none is running; try later "
+            "or use the 'preview' preset",
+            {"capability": "gpu", "stages": gpu},
+        )
+
+
 def stages_for(opts: JobOptions, st: AppState) -> list[str]:
     stages = list(st.settings.stages)
     if opts.until is not None:
@@ -113,7 +131,7 @@ async def owner_quota(st: AppState, owner: str) -> Quota:
     """The owner's disk quota and what all its job folders (every state) and the uploads
     this process is receiving for it hold now."""
     ids = set(await st.store.owner_job_ids(owner)) | st.uploads.get(owner, set())
-    used = await run_in_threadpool(folders_bytes, st.settings.jobs_dir, ids)
+    used = await run_in_threadpool(owner_bytes, st, ids)
     return Quota(st.settings.max_disk_bytes_per_key, used)
 
 

@@ -25,7 +25,7 @@ from api_schema import (
 )
 from api_schema.errors import ERROR_STATUS, ErrorCode
 from api_schema.store import JobRecord, encode_fields, is_job_id, new_job_id, utcnow
-from service import job_input, queueing, webhooks
+from service import blobs, job_input, queueing, webhooks
 from service.auth import Owner
 from service.errors import ApiError
 from service.probe import probe_upload
@@ -187,6 +187,7 @@ def too_many_jobs(st: AppState) -> ApiError:
             ErrorCode.prompt_outside_frame,
             ErrorCode.webhook_not_allowed,
             ErrorCode.too_many_jobs,
+            ErrorCode.no_capable_worker,
         ),
     },
 )
@@ -229,6 +230,7 @@ async def create_job(
         opts = job_input.parse_options(upload.fields.get("options"), st)
         if upload.path is None:  # receive_upload raised already; this narrows the type
             raise ApiError(ErrorCode.missing_video, "the request has no 'video' file part")
+        await job_input.check_capable_worker(st, opts)
         if opts.webhook:
             await webhooks.check_webhook(opts.webhook, st)
         limits = job_input.probe_limits(st, opts.preset, upload.size)
@@ -239,6 +241,7 @@ async def create_job(
             job_input.place_input, job_dir, upload.path, upload.filename, probe, limits, quota
         )
         shutil.rmtree(job_dir / ".upload", ignore_errors=True)
+        await run_in_threadpool(blobs.publish_job_dir, blobs.store_of(st), job_dir)
         now = utcnow()
         rec = JobRecord(
             id=job_id,
@@ -269,7 +272,7 @@ async def create_job(
             st.metrics.uploads_rejected[exc.code.value] += 1
         if key_sha:
             await st.store.release_idempotency(owner, key_sha, job_id)
-        await run_in_threadpool(shutil.rmtree, job_dir, True)
+        await run_in_threadpool(blobs.delete_job_files, st, job_id)
         raise
     finally:  # from here on the job's folder counts as one of the owner's jobs
         receiving.discard(job_id)
@@ -289,7 +292,13 @@ async def create_job(
 async def _enqueue(st: AppState, rec: JobRecord) -> None:
     try:
         ids = await run_in_threadpool(
-            queueing.enqueue_chain, st.rq, st.settings, rec.id, rec.stages, rec.generation
+            queueing.enqueue_chain,
+            st.rq,
+            st.settings,
+            rec.id,
+            rec.stages,
+            rec.generation,
+            rec.options.preset,
         )
     except Exception as exc:
         log.exception("enqueue failed for job %s", rec.id)
@@ -479,5 +488,5 @@ async def delete_job(rec: OwnedJob, st: State) -> Response:
             ErrorCode.job_active, "cancel the job before deleting it", {"state": rec.state.value}
         )
     await st.store.delete(rec)
-    await run_in_threadpool(shutil.rmtree, st.settings.jobs_dir / rec.id, True)
+    await run_in_threadpool(blobs.delete_job_files, st, rec.id)
     return Response(status_code=204)

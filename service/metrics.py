@@ -41,8 +41,14 @@ class Metrics:
             self._count[key] += 1
 
     def render(
-        self, job_states: dict[str, int], queue_length: int | None, workers: int | None
+        self,
+        job_states: dict[str, int],
+        queue_length: int | None,
+        workers: int | None,
+        queues: dict[str, tuple[int, float | None, int]] | None = None,
     ) -> str:
+        """``queues``: capability -> (jobs waiting, age of the oldest in seconds, workers
+        serving it)."""
         lines: list[str] = []
         with self._lock:
             lines += [
@@ -93,5 +99,27 @@ class Metrics:
                 "# HELP dm4d_workers Live RQ workers.",
                 "# TYPE dm4d_workers gauge",
                 f"dm4d_workers {workers}",
+            ]
+        if queues is not None:
+            lines += [
+                "# HELP dm4d_queue_depth Stages waiting, per capability queue (cpu, gpu).",
+                "# TYPE dm4d_queue_depth gauge",
+            ]
+            lines += [f"dm4d_queue_depth{_labels(queue=q)} {d}" for q, (d, _, _) in queues.items()]
+            lines += [
+                "# HELP dm4d_queue_oldest_age_seconds How long the oldest waiting stage has "
+                "waited (0 when none waits).",
+                "# TYPE dm4d_queue_oldest_age_seconds gauge",
+            ]
+            lines += [
+                f"dm4d_queue_oldest_age_seconds{_labels(queue=q)} {age or 0.0:.3f}"
+                for q, (_, age, _) in queues.items()
+            ]
+            lines += [
+                "# HELP dm4d_queue_workers Live workers serving each capability queue.",
+                "# TYPE dm4d_queue_workers gauge",
+            ]
+            lines += [
+                f"dm4d_queue_workers{_labels(queue=q)} {w}" for q, (_, _, w) in queues.items()
             ]
         return "\n".join(lines) + "\n"

@@ -58,12 +58,13 @@ async def readyz(st: State) -> Readiness:
 async def metrics(st: State) -> PlainTextResponse:
     try:
         states = await st.store.state_counts()
-        qlen = await run_in_threadpool(queueing.queue_length, st.rq, st.settings)
+        queues = await run_in_threadpool(queueing.queue_report, st.rq, st.settings)
         workers = len(await run_in_threadpool(queueing.list_workers, st.rq, st.settings))
     except (RedisError, OSError):
-        states, qlen, workers = {}, None, None
+        states, queues, workers = {}, None, None
+    qlen = sum(d for d, _, _ in queues.values()) if queues is not None else None
     return PlainTextResponse(
-        st.metrics.render(states, qlen, workers), media_type="text/plain; version=0.0.4"
+        st.metrics.render(states, qlen, workers, queues), media_type="text/plain; version=0.0.4"
     )
 
 

@@ -13,12 +13,7 @@ from fastapi.security import HTTPAuthorizationCredentials
 from api_schema.errors import ErrorCode
 from api_schema.jobs import OUTPUT_ARTIFACTS, OUTPUT_NAME_PATTERN
 from api_schema.store import JobRecord, is_job_id
-from service.artifacts_api import (
-    Download,
-    download_route,
-    gone_or_missing,
-    resolve_artifact,
-)
+from service.artifacts_api import Download, download_route, gone_or_missing
 from service.auth import auth_failure, bearer_scheme
 from service.errors import ApiError
 from service.jobs_api import State
@@ -82,5 +77,5 @@ async def download_output(
         raise ApiError(
             ErrorCode.output_not_found, f"the job has no {name!r} output (yet)", {"name": name}
         )
-    path = resolve_artifact(st.settings.jobs_dir, rec.id, artifact)
-    return dl.send(path, art, f"dm4d-{rec.id}-{artifact.rsplit('/', 1)[-1]}")
+    filename = f"dm4d-{rec.id}-{artifact.rsplit('/', 1)[-1]}"
+    return await dl.serve(st, rec.id, artifact, art, filename)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from datetime import UTC, datetime
+from typing import Any
 
 import redis
 from rq import Queue, Retry, Worker
@@ -19,8 +20,8 @@ from rq.job import Job
 from rq.serializers import JSONSerializer
 
 from api_schema import WorkerPublic
+from api_schema.chain import CAPABILITIES, Capability, job_id_of, queue_name, rq_job_id
 from api_schema.chain import cancel_pending as cancel_pending  # re-export
-from api_schema.chain import job_id_of, rq_job_id
 from service.settings import ServiceSettings
 
 log = logging.getLogger(__name__)
@@ -37,13 +38,24 @@ def stage_retry(settings: ServiceSettings) -> Retry:
     )
 
 
+def _queue(conn: redis.Redis, settings: ServiceSettings, cap: str) -> Queue:
+    return Queue(queue_name(settings.queue, cap), connection=conn, serializer=JSONSerializer)
+
+
 def enqueue_chain(
-    conn: redis.Redis, settings: ServiceSettings, job_id: str, stages: list[str], generation: int
+    conn: redis.Redis,
+    settings: ServiceSettings,
+    job_id: str,
+    stages: list[str],
+    generation: int,
+    preset: str = "preview",
 ) -> list[str]:
-    q = Queue(settings.queue, connection=conn, serializer=JSONSerializer)
+    """Each stage goes to the queue of its capability (``ServiceSettings.capability``);
+    ``depends_on`` chains them across queues."""
     prev: Job | None = None
     ids: list[str] = []
     for stage in stages:
+        q = _queue(conn, settings, settings.capability(preset, stage))
         job = q.enqueue_call(
             TASK,
             args=(job_id, stage),
@@ -61,14 +73,40 @@ def enqueue_chain(
     return ids
 
 
-def queue_length(conn: redis.Redis, settings: ServiceSettings) -> int:
-    return int(Queue(settings.queue, connection=conn, serializer=JSONSerializer).count)
+def queue_report(
+    conn: redis.Redis, settings: ServiceSettings, scan: int = 1000
+) -> dict[str, tuple[int, float | None, int]]:
+    """Per capability queue: (stages waiting, seconds the oldest of them has waited, live
+    workers serving it), for autoscalers. The age is over the first ``scan`` waiting
+    stages (retries go to the front, so the oldest is not always the first)."""
+    now = datetime.now(UTC)
+    out: dict[str, tuple[int, float | None, int]] = {}
+    for cap in CAPABILITIES:
+        q = _queue(conn, settings, cap)
+        ids = q.get_job_ids(0, scan - 1)
+        times = [
+            _aware(j.enqueued_at)
+            for j in Job.fetch_many(ids, connection=conn, serializer=JSONSerializer)
+            if j is not None and j.enqueued_at is not None
+        ]
+        oldest = min((t for t in times if t is not None), default=None)
+        age = (now - oldest).total_seconds() if oldest else None
+        out[cap] = (int(q.count), age, len(Worker.all(connection=conn, queue=q)))
+    return out
+
+
+def serving_workers(conn: redis.Redis, settings: ServiceSettings, cap: Capability) -> int:
+    """Live workers that take work from the queue of ``cap``."""
+    return len(Worker.all(connection=conn, queue=_queue(conn, settings, cap)))
 
 
 def list_workers(conn: redis.Redis, settings: ServiceSettings) -> list[WorkerPublic]:
-    q = Queue(settings.queue, connection=conn, serializer=JSONSerializer)
+    found: dict[str, Any] = {}
+    for cap in CAPABILITIES:
+        for w in Worker.all(connection=conn, queue=_queue(conn, settings, cap)):
+            found.setdefault(w.name, w)
     out = []
-    for w in Worker.all(connection=conn, queue=q):
+    for w in found.values():
         current = w.get_current_job_id()
         out.append(
             WorkerPublic(
@@ -96,12 +134,13 @@ def forget_worker(conn: redis.Redis, name: str) -> None:
 
 
 def release_scheduler_lock(conn: redis.Redis, queue: str) -> None:
-    """Drop the RQ scheduler lock of ``queue``: a reaper killed with SIGKILL leaves it for
-    a minute, and the restarted reaper would not enqueue scheduled retries until then.
-    Only for a deployment with one reaper (``dm4d serve``), restarting it."""
+    """Drop the RQ scheduler locks of the capability queues of ``queue``: a reaper killed
+    with SIGKILL leaves them for a minute, and the restarted reaper would not enqueue
+    scheduled retries until then. Only for a deployment with one reaper (``dm4d serve``),
+    restarting it."""
     from rq.scheduler import RQScheduler
 
-    conn.delete(RQScheduler.get_locking_key(queue))
+    conn.delete(*(RQScheduler.get_locking_key(queue_name(queue, c)) for c in CAPABILITIES))
 
 
 def _aware(t: datetime | None) -> datetime | None:

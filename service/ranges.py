@@ -13,8 +13,10 @@ answers the same headers without a body. ``Content-Disposition`` carries a filen
 from __future__ import annotations
 
 import re
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import anyio
 from fastapi.responses import Response, StreamingResponse
@@ -100,6 +102,56 @@ def _matches(header: str | None, etag: str) -> bool:
     return "*" in tags or etag in tags
 
 
+@dataclass(frozen=True)
+class Answer:
+    """What a download answers, before the body: status, headers, the byte span."""
+
+    status: int
+    headers: dict[str, str]
+    start: int
+    length: int
+
+    def response(self, method: str, media: str, body: Callable[[], Any]) -> Response:
+        """A 304, the headers of a HEAD, or ``body()`` (an iterator of the span) streamed."""
+        if self.status == 304:
+            return Response(status_code=304, headers=self.headers)
+        if method == "HEAD":
+            return Response(status_code=self.status, headers=self.headers, media_type=media)
+        return StreamingResponse(
+            body(), status_code=self.status, media_type=media, headers=self.headers
+        )
+
+
+def conditional_headers(
+    size: int,
+    etag: str,
+    range_header: str | None,
+    *,
+    if_none_match: str | None = None,
+    if_range: str | None = None,
+    filename: str | None = None,
+    inline: bool = False,
+) -> Answer:
+    """The status and headers of a download of ``size`` bytes whose strong ETag (quoted)
+    is ``etag``."""
+    headers = {"Accept-Ranges": "bytes", "ETag": etag, "Cache-Control": "private, no-cache"}
+    if filename:
+        headers["Content-Disposition"] = safe_disposition(filename, inline)
+    if _matches(if_none_match, etag):
+        return Answer(304, headers, 0, 0)
+    if if_range is not None and if_range.strip() != etag:
+        range_header = None  # the client's copy is another version: send it all
+    rng = parse_range(range_header, size)
+    start, end = rng if rng is not None else (0, size - 1)
+    length = end - start + 1 if size else 0
+    headers["Content-Length"] = str(length)
+    status = 200
+    if rng is not None:
+        status = 206
+        headers["Content-Range"] = f"bytes {start}-{end}/{size}"
+    return Answer(status, headers, start, length)
+
+
 def file_response(
     path: Path,
     range_header: str | None,
@@ -111,25 +163,13 @@ def file_response(
     filename: str | None = None,
     inline: bool = False,
 ) -> Response:
-    size = path.stat().st_size
-    etag = etag_of(path, sha256)
-    headers = {"Accept-Ranges": "bytes", "ETag": etag, "Cache-Control": "private, no-cache"}
-    if filename:
-        headers["Content-Disposition"] = safe_disposition(filename, inline)
-    if _matches(if_none_match, etag):
-        return Response(status_code=304, headers=headers)
-    if if_range is not None and if_range.strip() != etag:
-        range_header = None  # the client's copy is another version: send it all
-    rng = parse_range(range_header, size)
-    start, end = rng if rng is not None else (0, size - 1)
-    length = end - start + 1 if size else 0
-    headers["Content-Length"] = str(length)
-    status = 200
-    if rng is not None:
-        status = 206
-        headers["Content-Range"] = f"bytes {start}-{end}/{size}"
-    if method == "HEAD":
-        return Response(status_code=status, headers=headers, media_type=media_type(path))
-    return StreamingResponse(
-        _read(path, start, length), status_code=status, media_type=media_type(path), headers=headers
+    a = conditional_headers(
+        path.stat().st_size,
+        etag_of(path, sha256),
+        range_header,
+        if_none_match=if_none_match,
+        if_range=if_range,
+        filename=filename,
+        inline=inline,
     )
+    return a.response(method, media_type(path), lambda: _read(path, a.start, a.length))

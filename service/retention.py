@@ -1,4 +1,5 @@
-"""Retention: the operator's limits on how long a finished job's files stay on disk.
+"""Retention: the operator's limits on how long a finished job's files stay in the
+artifact store (the job folder, or S3 objects: ``api_schema.blobstore``).
 
 ``DM4D_RETAIN_INPUTS_S`` (the upload under ``input/``), ``DM4D_RETAIN_INTERMEDIATES_S``
 (every other file the stages wrote: checkpoints, stage folders, previews) and
@@ -15,15 +16,15 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 import time
 from datetime import UTC, datetime
-from pathlib import Path
 
 from fastapi.concurrency import run_in_threadpool
 
+from api_schema.blobstore import BlobStore
 from api_schema.jobs import OUTPUT_ARTIFACTS, RetentionClass
 from api_schema.store import JobRecord
+from service.blobs import store_of
 from service.state import AppState
 
 log = logging.getLogger(__name__)
@@ -47,22 +48,12 @@ def classify(name: str) -> RetentionClass:
     return "outputs" if name in OUTPUT_FILES else "intermediates"
 
 
-def delete_class(job_dir: Path, cls: RetentionClass) -> list[str]:
-    """Delete the files of one class in a job folder; their relative names."""
-    gone: list[str] = []
-    if not job_dir.is_dir():
-        return gone
-    for path in sorted(job_dir.rglob("*"), reverse=True):  # files before their folders
-        rel = path.relative_to(job_dir).as_posix()
-        if path.is_symlink() or path.is_file():
-            if classify(rel) == cls:
-                path.unlink(missing_ok=True)
-                gone.append(rel)
-        elif path.is_dir() and not any(path.iterdir()):
-            path.rmdir()
-    if cls == "inputs":
-        shutil.rmtree(job_dir / "input", ignore_errors=True)
-    return sorted(gone)
+def delete_class(blobs: BlobStore, job_id: str, cls: RetentionClass) -> list[str]:
+    """Delete the files of one class of a job from the store; their relative names."""
+    found = [b.key for b in blobs.list_prefix(f"{job_id}/")]
+    doomed = [k for k in found if classify(k.split("/", 1)[1]) == cls]
+    blobs.delete(doomed)
+    return sorted(k.split("/", 1)[1] for k in doomed)
 
 
 async def sweep(st: AppState, now: float | None = None) -> dict[str, list[RetentionClass]]:
@@ -93,10 +84,9 @@ async def _sweep_job(
     ended = rec.finished_at.timestamp()
     expired = dict(rec.expired or {})
     due = [c for c, ttl in limits.items() if c not in expired and ended + ttl <= now]
-    job_dir = st.settings.jobs_dir / rec.id
     k = st.store.keys
     for cls in due:
-        gone = await run_in_threadpool(delete_class, job_dir, cls)
+        gone = await run_in_threadpool(delete_class, store_of(st), rec.id, cls)
         keys = await st.store.r.hkeys(k.artifacts(rec.id))
         names = [str(n) for n in keys if classify(str(n)) == cls]
         if names:

@@ -14,9 +14,11 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, NamedTuple
 
 from pydantic import AliasChoices, Field, field_validator, model_validator
-from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+from pydantic_settings import NoDecode, SettingsConfigDict
 
 from api_schema import STAGE_NAMES
+from api_schema.blobstore import StoreSettings
+from api_schema.chain import Capability
 
 DEFAULT_STAGE_TIMEOUTS: dict[str, int] = {
     "preprocess": 900,
@@ -78,7 +80,7 @@ class InputLimits(NamedTuple):
     pixels: int  # width x height of one frame
 
 
-class ServiceSettings(BaseSettings):
+class ServiceSettings(StoreSettings):
     """Everything the API process reads from its environment."""
 
     model_config = SettingsConfigDict(
@@ -144,6 +146,25 @@ class ServiceSettings(BaseSettings):
     stages: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: [str(s) for s in STAGE_NAMES]
     )
+    gpu_presets: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["paper"],
+        description="presets whose gpu_stages go to the gpu queue (the rest: cpu queue)",
+    )
+    gpu_stages: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["coarse", "refine", "dynamic"],
+        description="the stages of a gpu preset's job that need a GPU worker",
+    )
+    require_gpu_worker: bool = Field(
+        default=False,
+        description="refuse (503 no_capable_worker) a job that needs a GPU while no worker "
+        "serves the gpu queue; off: it waits in the queue until one comes",
+    )
+    download_redirect: bool = Field(
+        default=False,
+        description="with a remote artifact store: answer a download with a 307 to a "
+        "presigned URL (valid download_url_ttl_s) instead of streaming it through the API",
+    )
+    download_url_ttl_s: int = Field(default=300, ge=1, le=7 * 86400)
     stage_timeouts: dict[str, int] = Field(default_factory=lambda: dict(DEFAULT_STAGE_TIMEOUTS))
     retry_max: int = Field(default=3, ge=1, le=20)
     retry_intervals: Annotated[list[int], NoDecode] = Field(default_factory=lambda: [2, 10, 30])
@@ -191,6 +212,8 @@ class ServiceSettings(BaseSettings):
         "api_keys",
         "cors_origins",
         "stages",
+        "gpu_presets",
+        "gpu_stages",
         "url_signing_keys",
         "webhook_allow_networks",
         mode="before",
@@ -230,7 +253,7 @@ class ServiceSettings(BaseSettings):
                 )
         return v
 
-    @field_validator("stages")
+    @field_validator("stages", "gpu_stages")
     @classmethod
     def _known_stages(cls, v: list[str]) -> list[str]:
         unknown = [s for s in v if s not in STAGE_NAMES]
@@ -276,6 +299,10 @@ class ServiceSettings(BaseSettings):
             seconds=self.max_input_seconds_paper if paper else self.max_input_seconds_preview,
             pixels=self.max_input_pixels_paper if paper else self.max_input_pixels_preview,
         )
+
+    def capability(self, preset: str, stage: str) -> Capability:
+        """Which workers run ``stage`` of a ``preset`` job (its RQ queue)."""
+        return "gpu" if preset in self.gpu_presets and stage in self.gpu_stages else "cpu"
 
     def stage_timeout(self, stage: str) -> int:
         return int(self.stage_timeouts.get(stage, DEFAULT_STAGE_TIMEOUTS.get(stage, 3600)))

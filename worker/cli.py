@@ -27,6 +27,12 @@ def register_worker(subparsers: Any) -> None:
     p.add_argument("--burst", action="store_true", help="exit when the queue is empty")
     p.add_argument("--redis-url", default=None, help="overrides REDIS_URL")
     p.add_argument("--data-dir", default=None, help="overrides DM4D_DATA_DIR")
+    p.add_argument(
+        "--serves",
+        default=None,
+        choices=["cpu", "gpu", "gpu,cpu", "cpu,gpu"],
+        help="overrides DM4D_SERVES: the stage queues to take work from (default gpu,cpu)",
+    )
     p.set_defaults(func=_main)
 
 
@@ -36,6 +42,8 @@ def _main(args: argparse.Namespace) -> int:
         os.environ["REDIS_URL"] = args.redis_url
     if args.data_dir:
         os.environ["DM4D_DATA_DIR"] = args.data_dir
+    if args.serves:
+        os.environ["DM4D_SERVES"] = args.serves
     from worker.settings import WorkerSettings
 
     settings = WorkerSettings()
@@ -56,7 +64,10 @@ def _main(args: argparse.Namespace) -> int:
     wait_for_redis(conn, settings.redis_retry_max_s)
     worker = make_worker(settings, conn, name=args.name, on_horse_killed=record_killed_horse)
     log.info(
-        "worker %s on queue %s (runner: %s)", worker.name, settings.queue, settings.stage_runner
+        "worker %s on queues %s (runner: %s)",
+        worker.name,
+        ",".join(settings.queues),
+        settings.stage_runner,
     )
     worker.work(burst=args.burst, logging_level=logging.getLevelName(logging.getLogger().level))
     return 0

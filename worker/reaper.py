@@ -42,15 +42,19 @@ class Reaper:
         self.settings = settings
         self.conn = conn or redis.Redis.from_url(settings.redis_url)
         self.store: WorkerStore = store or store_for(settings)
-        self.queue = Queue(settings.queue, connection=self.conn, serializer=JSONRetrySerializer)
-        self.registry = StartedJobRegistry(queue=self.queue)
+        self.queues = [
+            Queue(name, connection=self.conn, serializer=JSONRetrySerializer)
+            for name in settings.all_queues
+        ]
+        self.registries = [StartedJobRegistry(queue=q) for q in self.queues]
         self.scheduler = RQScheduler(
-            [settings.queue], connection=self.conn, serializer=JSONRetrySerializer
+            settings.all_queues, connection=self.conn, serializer=JSONRetrySerializer
         )
         self.ticks = 0
 
     def tick(self) -> None:
-        self.registry.cleanup()
+        for registry in self.registries:
+            registry.cleanup()
         if not self.scheduler.acquired_locks or self.ticks % 10 == 0:
             self.scheduler.acquire_locks()
         if self.scheduler.acquired_locks:
@@ -83,7 +87,9 @@ class Reaper:
 
     def run(self, stop: threading.Event) -> None:
         log.info(
-            "reaper on queue %s every %.1f s", self.settings.queue, self.settings.reaper_interval_s
+            "reaper on queues %s every %.1f s",
+            ",".join(self.settings.all_queues),
+            self.settings.reaper_interval_s,
         )
         while not stop.is_set():
             t0 = time.monotonic()

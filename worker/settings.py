@@ -5,10 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 from pydantic import AliasChoices, Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsConfigDict
+
+from api_schema.blobstore import StoreSettings
+from api_schema.chain import CAPABILITIES, queue_name
 
 
-class WorkerSettings(BaseSettings):
+class WorkerSettings(StoreSettings):
     model_config = SettingsConfigDict(
         env_prefix="DM4D_", extra="ignore", frozen=True, populate_by_name=True
     )
@@ -23,6 +26,18 @@ class WorkerSettings(BaseSettings):
         description="'name=/path/model.onnx,...': matting models a job may pick by name",
     )
     queue: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
+    serves: str = Field(
+        default="gpu,cpu",
+        pattern=r"^(cpu|gpu)(,(cpu|gpu))?$",
+        description="the stage queues this worker takes work from, in order of preference: "
+        "'cpu' on a CPU-only host, 'gpu,cpu' (the default) on a GPU host or alone",
+    )
+    checkpoint_sync_s: float = Field(
+        default=2.0,
+        gt=0.0,
+        description="with a remote artifact store: how often a running stage's new "
+        "checkpoint is looked for and uploaded",
+    )
     key_prefix: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
     stage_runner: str = Field(
         default="pipeline",
@@ -61,3 +76,14 @@ class WorkerSettings(BaseSettings):
     @property
     def jobs_dir(self) -> Path:
         return self.data_dir / "jobs"
+
+    @property
+    def queues(self) -> list[str]:
+        """The RQ queues of ``serves``, preferred first."""
+        caps = [c for c in self.serves.split(",") if c in CAPABILITIES]
+        return [queue_name(self.queue, c) for c in dict.fromkeys(caps)]
+
+    @property
+    def all_queues(self) -> list[str]:
+        """Every capability's queue (the reaper looks after all of them)."""
+        return [queue_name(self.queue, c) for c in CAPABILITIES]

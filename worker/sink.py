@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -49,8 +50,10 @@ class RedisProgressSink:
         retry_reason: str | None,
         job_dir: Path,
         min_interval_s: float = 0.5,
+        publish: Callable[[str], None] | None = None,
     ) -> None:
         self.store = store
+        self.publish = publish  # uploads a file of the job folder (a remote store)
         self.rec = rec
         self.stage = stage
         self.attempt = attempt
@@ -163,4 +166,6 @@ class RedisProgressSink:
         folder = self.job_dir / "previews"
         folder.mkdir(parents=True, exist_ok=True)
         fileio.atomic_write_bytes(folder / f"{stage}.png", png)
+        if self.publish is not None:
+            self.publish(f"previews/{stage}.png")
         register(self.store, self.rec, f"previews/{stage}.png", stage, self.job_dir, announce=False)

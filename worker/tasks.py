@@ -2,11 +2,14 @@
 
 RQ calls ``worker.tasks.run_stage`` (by dotted name, JSON arguments) once per stage, in
 the order the service chained them. The task checks the job record first (deleted,
-terminal or cancel requested -> nothing to do), takes the job's lease, runs the stage
-through the runner with a ``RedisProgressSink`` and a ``should_stop`` that reads the
-cancel flag, the worker's shutdown request and the lease, and records the outcome:
+terminal or cancel requested -> nothing to do), takes the job's lease, pulls what the
+stage needs from the artifact store (``worker.sync``; nothing with the local folder store),
+runs the stage through the runner with a ``RedisProgressSink`` and a ``should_stop`` that
+reads the cancel flag, the worker's shutdown request and the lease (checkpoints are
+uploaded as they appear), and records the outcome:
 
-- done: the stage's files become artifacts; after the last stage the job ``succeeded``;
+- done: the stage's files are uploaded, then become artifacts; after the last stage the
+  job ``succeeded``;
 - interrupted by cancel: the job ends ``canceled`` and the remaining RQ jobs are canceled;
 - interrupted by shutdown: returns ``rq.Retry`` so RQ requeues the stage (it resumes from
   the checkpoint the stage just wrote);
@@ -43,6 +46,7 @@ from worker.signals import SHUTDOWN
 from worker.sink import RedisProgressSink
 from worker.stages import build_config, write_config
 from worker.store import WorkerStore, store_for
+from worker.sync import CheckpointUploader, JobSync
 
 log = logging.getLogger(__name__)
 
@@ -159,18 +163,33 @@ class StageTask:
             return self._failed(rec, stage, code, getattr(exc, "message", str(exc)), rq_job)
         except ValueError as exc:
             return self._failed(rec, stage, ErrorCode.invalid_input, str(exc), rq_job)
+        sync = JobSync(s.open_store(s.jobs_dir), rec.id, job_dir)
+        # what the stage reads (earlier stages) and resumes from (its own folder)
+        pulled = sync.pull(rec.stages[: rec.stages.index(stage) + 1])
+        if pulled:
+            log.info("job %s %s: %d files from the artifact store", rec.id, stage, pulled)
         sink = RedisProgressSink(
-            self.store, rec, stage, attempt, rec.last_failure, job_dir, s.progress_interval_s
+            self.store,
+            rec,
+            stage,
+            attempt,
+            rec.last_failure,
+            job_dir,
+            s.progress_interval_s,
+            publish=sync.push_file,
         )
         stop = StopCheck(self.store, rec.id, lease, s.stop_poll_s)
+        uploader = CheckpointUploader(sync, stage, s.checkpoint_sync_s, lambda: not stop.lease_lost)
         try:
-            runner.run_stage(job_dir, stage, config, sink=sink, should_stop=stop)
+            with uploader:
+                runner.run_stage(job_dir, stage, config, sink=sink, should_stop=stop)
         except runner.interrupted:
             if stop.canceled or self.store.cancel_requested(rec.id):
                 self._canceled(rec, stage, rq_job, step=sink.last_step)
                 return {"canceled": True}
             if stop.lease_lost:
                 raise
+            uploader.flush()  # the checkpoint the stage just wrote, for whoever resumes
             self.store.emit(
                 rec,
                 LogEvent(
@@ -187,6 +206,7 @@ class StageTask:
         except runner.deterministic as exc:
             code = str(getattr(exc, "code", ErrorCode.stage_failed.value))
             return self._failed(rec, stage, code, getattr(exc, "message", str(exc)), rq_job)
+        sync.push_stage(stage)
         artifacts.register_stage(self.store, rec, stage, job_dir)
         if stage == "preprocess":
             self._record_mask(rec, job_dir)

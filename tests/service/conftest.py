@@ -60,3 +60,22 @@ def stack(redis_url: str, tmp_path: Path) -> Iterator[Stack]:
     s = Stack(redis_url, tmp_path / "data")
     yield s
     s.close()
+
+
+@pytest.fixture(scope="session")
+def s3_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
+    """A real S3 API (moto's standalone server) on 127.0.0.1 for the whole session."""
+    from dm4d_s3_server import S3_ENV, S3Server, moto_command
+
+    if moto_command() is None:
+        pytest.skip("needs moto_server (pip install 'moto[server]')")
+    srv = S3Server(tmp_path_factory.mktemp("s3") / "moto.log")
+    saved = {k: os.environ.get(k) for k in S3_ENV}
+    os.environ.update(S3_ENV)  # boto3 in this process (the API under test) reads them
+    yield srv
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    srv.stop()

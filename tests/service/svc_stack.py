@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import httpx
@@ -75,6 +76,17 @@ class LiveApi:
     def stop(self) -> None:
         self.server.should_exit = True
         self.thread.join(10)
+        if self.thread.is_alive():
+            # a connection that never ends (a stream a client left open) holds a graceful
+            # shutdown forever; the server's background work (the maintenance loop, which
+            # holds a Redis lock) would go on into the next tests
+            warnings.warn(
+                f"uvicorn did not stop in 10 s ({os.environ.get('PYTEST_CURRENT_TEST')}); "
+                "forcing it",
+                stacklevel=2,
+            )
+            self.server.force_exit = True
+            self.thread.join(10)
 
 
 class Stack:

@@ -82,3 +82,34 @@ def test_the_openssl_recipe_of_the_docs_verifies(tmp_path: Path) -> None:
     (tmp_path / "body.json").write_bytes(body.replace(b"completed", b"Completed"))
     bad = subprocess.run(["bash", "-c", recipe], cwd=tmp_path, env=env, capture_output=True)
     assert bad.returncode == 1 and b"bad signature" in bad.stderr
+
+
+def test_every_store_and_routing_variable_is_documented_and_composed() -> None:
+    """The "three hosts" recipe and the configuration tables name every variable of the
+    artifact store and the queues; compose has MinIO (profile s3) and a GPU worker."""
+    import yaml
+
+    from api_schema.blobstore import StoreSettings
+    from worker.settings import WorkerSettings
+
+    text = DOC.read_text()
+    names = set(StoreSettings.model_fields) | {"serves", "checkpoint_sync_s"}
+    names |= {"download_redirect", "download_url_ttl_s", "gpu_presets", "gpu_stages"}
+    names |= {"require_gpu_worker"}
+    for name in sorted(names):
+        assert f"`DM4D_{name.upper()}`" in text, name
+    recipe = text.split("### Three hosts", 1)[1].split("\n## ", 1)[0]
+    for var in ("REDIS_URL", "DM4D_ARTIFACT_STORE", "DM4D_S3_ENDPOINT_URL", "AWS_ACCESS_KEY_ID"):
+        assert var in recipe
+    assert "--serves cpu" in recipe and "--serves gpu" in recipe
+    assert WorkerSettings(serves="cpu").queues == ["dm4d"]
+    assert WorkerSettings().queues == ["dm4d-gpu", "dm4d"]
+    spec = yaml.safe_load((DOC.parents[1] / "docker" / "compose.yaml").read_text())
+    services = spec["services"]
+    assert services["minio"]["profiles"] == ["s3"] and "minio-data" in spec["volumes"]
+    assert services["minio-init"]["depends_on"]["minio"]["condition"] == "service_healthy"
+    assert services["worker-cuda"]["profiles"] == ["gpu"]
+    assert services["worker-cuda"]["environment"]["DM4D_SERVES"].startswith("${")
+    for name in ("api", "worker", "reaper", "worker-cuda"):
+        env = services[name]["environment"]
+        assert {"DM4D_ARTIFACT_STORE", "DM4D_S3_ENDPOINT_URL", "AWS_ACCESS_KEY_ID"} <= set(env)

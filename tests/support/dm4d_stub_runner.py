@@ -9,7 +9,13 @@ processes they start). It ships in no package.
 the previous stage's manifest), resumes from ``<stage>/checkpoint.json``, checkpoints
 every ``config.checkpoint_every`` steps and whenever ``should_stop()`` turns true (then
 raises ``StubInterrupted``), reports progress, and writes ``manifest.json`` last. The
-export stub writes a real (tiny) ``result.usdc``.
+export stub writes a real (tiny) ``result.usdc``; with ``DM4D_STUB_PREVIEW=1`` also a real
+``preview.mp4`` and ``poster.png``, and with ``DM4D_STUB_3D=1`` an animated ``result.glb``
+(morph targets, vertex colours) and ``result_splats.ply`` (frame 0's Gaussians): the
+project's writers on ``dm4d_export_examples``' twisting torus, for the dashboard's viewer.
+
+``DM4D_STUB_FAIL_SEED=<n>``: a job whose ``seed`` is n fails in preprocess with a coded
+error (``StubFailure``, deterministic: no retry), as a video without a foreground does.
 
 Steps per stage: ``config.<stage>.steps`` where the section has one (refine, dynamic),
 else ``DM4D_STUB_STEPS``; each step sleeps ``DM4D_STUB_STEP_S``. Every executed step
@@ -37,6 +43,13 @@ CODE_VERSION = "stub-1"
 
 class StubInterrupted(Exception):
     """should_stop() returned True; a checkpoint was written before raising."""
+
+
+class StubFailure(Exception):
+    """A deterministic failure with the pipeline's ``code``/``message`` shape."""
+
+    code = "no_foreground"
+    message = "no foreground object was found in the video (stub failure for DM4D_STUB_FAIL_SEED)"
 
 
 @dataclass(frozen=True)
@@ -108,6 +121,19 @@ def _write_preview(video: Path, poster: Path, n: int = 24, size: int = 64) -> No
         Image.fromarray(frames[0]).save(tmp, format="PNG")
 
 
+def _write_3d(export_dir: Path) -> None:
+    """A real animated GLB (12 morph-target frames of a vertex-coloured torus) and frame 0's
+    Gaussians as a 3DGS PLY."""
+    from dm4d_export_examples import synthetic_result
+
+    from pipeline.export.gltf import write_glb
+    from pipeline.export.splats import write_splat_ply
+
+    result = synthetic_result(n_frames=12, rings=16, segments=24, per_face=2)
+    write_glb(result, export_dir / "result.glb")
+    write_splat_ply(result.static, result.frame(0), export_dir / "result_splats.ply")
+
+
 def run_stage(
     job_dir: Path,
     stage: str,
@@ -118,6 +144,9 @@ def run_stage(
 ) -> Path:
     if stage not in STAGE_ORDER:
         raise ValueError(f"stage must be one of {STAGE_ORDER}, got {stage!r}")
+    fail_seed = os.environ.get("DM4D_STUB_FAIL_SEED")
+    if stage == "preprocess" and fail_seed and str(getattr(config, "seed", "")) == fail_seed:
+        raise StubFailure(StubFailure.message)
     stage_dir = job_dir / stage
     stage_dir.mkdir(parents=True, exist_ok=True)
     prev = STAGE_ORDER[STAGE_ORDER.index(stage) - 1] if stage != "preprocess" else None
@@ -165,6 +194,8 @@ def run_stage(
         _write_usd(stage_dir / "result.usdc")
         if os.environ.get("DM4D_STUB_PREVIEW") == "1":
             _write_preview(stage_dir / "preview.mp4", stage_dir / "poster.png")
+        if os.environ.get("DM4D_STUB_3D") == "1":
+            _write_3d(stage_dir)
     _atomic_json(manifest, {**want, "seconds": time.monotonic() - t0, "finished_at": time.time()})
     ckpt_path.unlink(missing_ok=True)
     if sink is not None:
@@ -197,5 +228,5 @@ class FuncRunner:
         return stage in STAGE_ORDER and stage not in self.missing
 
 
-RUNNER = FuncRunner()
+RUNNER = FuncRunner(deterministic=(StubFailure,))
 SPEC = "dm4d_stub_runner:RUNNER"  # the DM4D_STAGE_RUNNER value that loads it

@@ -23,6 +23,12 @@ def queue_name(base: str, capability: str) -> str:
     return base if capability == "cpu" else f"{base}-{capability}"
 
 
+def model_queue_name(base: str, model: str) -> str:
+    """The RQ queue of the stages that need guidance model ``model`` (a name registered in
+    ``DM4D_MODELS``): ``<base>-gpu-<model>``, served only by GPU workers that hold it."""
+    return f"{queue_name(base, 'gpu')}-{model}"
+
+
 def rq_job_id(job_id: str, generation: int, stage: str) -> str:
     return f"{PREFIX}-{job_id}-g{generation}-{stage}"
 

@@ -45,6 +45,7 @@ class ErrorCode(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
     frame_too_large = "frame_too_large"
     prompt_outside_frame = "prompt_outside_frame"
     webhook_not_allowed = "webhook_not_allowed"
+    guidance_unavailable = "guidance_unavailable"
     # state conflicts and limits
     job_not_cancelable = "job_not_cancelable"
     job_not_retryable = "job_not_retryable"
@@ -99,6 +100,7 @@ ERROR_STATUS: dict[ErrorCode, int] = {
     ErrorCode.frame_too_large: 422,
     ErrorCode.prompt_outside_frame: 422,
     ErrorCode.webhook_not_allowed: 422,
+    ErrorCode.guidance_unavailable: 422,
     ErrorCode.too_many_jobs: 429,
     ErrorCode.too_many_auth_failures: 429,
     ErrorCode.internal_error: 500,

@@ -23,6 +23,7 @@ from api_schema.settings import config_option
 WebhookEvent = Literal["start", "stage", "completed"]
 WEBHOOK_EVENTS: tuple[WebhookEvent, ...] = get_args(WebhookEvent)
 MaskMethod = Literal["auto", "alpha", "prompt", "matting", "background", "temporal"]
+GuidanceMethod = Literal["none", "zero123"]
 # Job options take JSON numbers for integers (no "64", true or 8.0): strict, field by field,
 # so a stored record's lists still load as the box's tuple.
 Coord = Annotated[StrictInt, Field(ge=0, le=65_536)]
@@ -103,6 +104,22 @@ class JobOptions(BaseModel):
         description="a local matting model the operator registered by name "
         "(DM4D_MATTING_MODELS on the server)",
     )
+    refine_guidance: GuidanceMethod | None = config_option(
+        "refine.guidance",
+        description="zero123: SDS guidance from a novel-view diffusion model in the refine "
+        "stage (needs a model the operator registered, DM4D_MODELS; see guidance_model)",
+    )
+    dynamic_guidance: GuidanceMethod | None = config_option(
+        "dynamic.guidance",
+        description="zero123: SDS guidance from a novel-view diffusion model in the dynamic "
+        "stage (needs a model the operator registered, DM4D_MODELS; see guidance_model)",
+    )
+    guidance_model: str | None = Field(
+        default=None,
+        pattern=r"^[A-Za-z0-9._-]{1,64}$",
+        description="the guidance model of the guided stages: a name the operator "
+        "registered (DM4D_MODELS on the server), never a path; default the first registered",
+    )
     batch: str | None = Field(
         default=None,
         pattern=r"^[A-Za-z0-9._-]{1,64}$",
@@ -149,6 +166,16 @@ class JobOptions(BaseModel):
                 out[name] = str(extra["config_key"])
         return out
 
+    def guided_stages(self) -> list[StageName]:
+        """The stages this job asks diffusion guidance for (``GUIDED_STAGES``), in order."""
+        return [st for st, f in GUIDED_STAGES.items() if getattr(self, f) not in (None, "none")]
+
+    def stage_models(self) -> dict[str, str]:
+        """Guided stage -> the registered guidance model it needs (empty without one)."""
+        if self.guidance_model is None:
+            return {}
+        return {stage: self.guidance_model for stage in self.guided_stages()}
+
     @field_validator("box", mode="before")
     @classmethod
     def _box_from_text(cls, v: object) -> object:
@@ -174,6 +201,11 @@ class JobOptions(BaseModel):
         return v
 
 
+# stage -> the JobOptions field that turns its guidance on (coarse.guidance is not offered:
+# the coarse stage does not take a guidance model yet)
+GUIDED_STAGES: dict[StageName, str] = {"refine": "refine_guidance", "dynamic": "dynamic_guidance"}
+
+
 def option_names() -> list[str]:
     """Every name a job option may be given by: field names and the pipeline's dotted keys."""
     names = set(JobOptions.model_fields) | set(JobOptions.config_keys().values())
@@ -195,16 +227,40 @@ def _int_text(text: str) -> int | str:
     return int(text) if re.fullmatch(r"-?[0-9]{1,12}", text) else text
 
 
+_MODEL_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
+
+
+def model_registry(text: str, *, strict: bool = False) -> dict[str, str]:
+    """A ``name=path[,name=path]`` registry (``DM4D_MATTING_MODELS``, ``DM4D_MODELS``) ->
+    {name: path}, in the order given; empty items and whitespace around items are ignored.
+    ``strict`` (settings validation): an item without ``=path``, a bad name (1-64 of A-Z a-z
+    0-9 . _ -) or a duplicate is ValueError; otherwise items without ``=`` are skipped.
+    (pipeline.stages.matting.parse_registry validates the matting registry's files fully.)"""
+    out: dict[str, str] = {}
+    for pos, item in enumerate((p.strip() for p in (text or "").split(",")), 1):
+        if not item:
+            continue
+        name, sep, path = item.partition("=")
+        name, path = name.strip(), path.strip()
+        if strict:
+            if not sep or not path:
+                raise ValueError(f"model registry item {pos} ({name or item!r}) must be name=path")
+            if not _MODEL_NAME.fullmatch(name):
+                raise ValueError(
+                    f"model registry item {pos}: bad model name {name!r} "
+                    "(1-64 of A-Z a-z 0-9 . _ -)"
+                )
+            if name in out:
+                raise ValueError(f"model registry: duplicate model name {name!r}")
+        if sep:
+            out[name] = path
+    return out
+
+
 def model_registry_names(text: str) -> list[str]:
-    """The names in a ``name=path[,name=path]`` registry (``DM4D_MATTING_MODELS``); the worker
-    resolves the paths (pipeline.stages.matting.parse_registry validates them fully)."""
-    names = []
-    for item in (p.strip() for p in text.split(",")):
-        if item:
-            name, sep, _ = item.partition("=")
-            if sep:
-                names.append(name.strip())
-    return names
+    """The names in a ``name=path[,name=path]`` registry (``model_registry``), in order; the
+    service checks job options against them and never sees more than the names."""
+    return list(model_registry(text))
 
 
 # The Create schema of the Create/Public pair (the upload itself is the multipart file part).

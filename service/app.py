@@ -136,7 +136,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     )
 
     @asynccontextmanager
-    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+    async def lifespan(served: FastAPI) -> AsyncIterator[None]:
         private_dir(settings.jobs_dir)
         log.info(
             "dm4d API: %d API key(s), mode %s, data in %s",
@@ -145,6 +145,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
             settings.data_dir,
         )
         maintenance = Maintenance(state) if settings.maintenance else None
+        served.state.maintenance = maintenance  # an embedder (tests' LiveApi) may stop it
         task = asyncio.create_task(maintenance.run()) if maintenance else None
         try:
             yield

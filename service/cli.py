@@ -164,7 +164,7 @@ def _serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     say = _ServeLog(logs / "serve.log")
-    hooks = _RedisHooks(env["REDIS_URL"], env.get("DM4D_QUEUE", "dm4d"))
+    hooks = _RedisHooks(env["REDIS_URL"], env.get("DM4D_QUEUE", "dm4d"), env.get("DM4D_MODELS", ""))
     sup = Supervisor(policy, status_path, say, redis_ok=hooks.ping)
     cli = dm4d_argv()
     if redis_server is not None:
@@ -300,9 +300,10 @@ class _RedisHooks:
     """The supervisor's few Redis calls (short timeouts; every failure is the caller's to
     ignore): is Redis answering, forget a dead worker, release a dead reaper's lock."""
 
-    def __init__(self, url: str, queue: str) -> None:
+    def __init__(self, url: str, queue: str, models: str = "") -> None:
         self.url = url
         self.queue = queue
+        self.models = models  # DM4D_MODELS: the reaper also schedules their queues
         self._conn: Any = None
 
     @property
@@ -324,9 +325,10 @@ class _RedisHooks:
         forget_worker(self.conn, name)
 
     def release_scheduler_lock(self) -> None:
+        from api_schema.jobs import model_registry_names
         from service.queueing import release_scheduler_lock
 
-        release_scheduler_lock(self.conn, self.queue)
+        release_scheduler_lock(self.conn, self.queue, model_registry_names(self.models))
 
     def close(self) -> None:
         if self._conn is not None:
@@ -342,8 +344,8 @@ environment:
 job options (--set KEY=VALUE; values are JSON where they parse): the pipeline's dotted
 keys, as `dm4d run --set` takes them, or the service's names for them:
 {keys}
-  and preset=preview|paper, until=STAGE, matting_model=NAME, batch=LABEL, name=TEXT,
-  webhook=URL, webhook_events=start,stage,completed
+  and preset=preview|paper, until=STAGE, matting_model=NAME, guidance_model=NAME,
+  batch=LABEL, name=TEXT, webhook=URL, webhook_events=start,stage,completed
 
 errors are one line on stderr; exit status 2: bad arguments, 1: the server refused the
 job, could not be reached, or the job failed."""

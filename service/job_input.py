@@ -46,12 +46,55 @@ def parse_options(raw: str | None, st: AppState) -> JobOptions:
             f"matting_model {opts.matting_model!r} is not registered on this server",
             {"errors": [{"loc": ["matting_model"], "msg": "unknown model", "type": "value_error"}]},
         )
+    opts = check_guidance(opts, s.model_names)
     if opts.until is not None and opts.until not in s.stages:
         raise ApiError(
             ErrorCode.invalid_options,
             f"until={opts.until!r} is not a stage this server runs ({s.stages})",
             {"errors": [{"loc": ["until"], "msg": "unknown stage", "type": "value_error"}]},
         )
+    return opts
+
+
+def check_guidance(opts: JobOptions, names: list[str]) -> JobOptions:
+    """Guidance options against the registered model ``names`` (``DM4D_MODELS``): guidance
+    on a server without a model is 422 ``guidance_unavailable``, an unknown name (or a model
+    for a job that asks no stage for guidance) ``invalid_options``. A guided job without a
+    ``guidance_model`` gets the first registered one (so its record says which ran)."""
+    guided = opts.guided_stages()
+    if not guided and opts.guidance_model is None:
+        return opts
+    if not names:
+        raise ApiError(
+            ErrorCode.guidance_unavailable,
+            "diffusion guidance (zero123) needs a guidance model and this server has none "
+            "registered (the operator sets DM4D_MODELS=name=/path/to/model-folder)",
+            {"stages": guided, "registered": []},
+        )
+    if opts.guidance_model is not None and opts.guidance_model not in names:
+        raise ApiError(
+            ErrorCode.invalid_options,
+            f"guidance_model {opts.guidance_model!r} is not registered on this server; "
+            f"registered: {', '.join(names)}",
+            {
+                "errors": [
+                    {"loc": ["guidance_model"], "msg": "unknown model", "type": "value_error"}
+                ],
+                "registered": names,
+            },
+        )
+    if not guided:
+        raise ApiError(
+            ErrorCode.invalid_options,
+            "guidance_model is only used with refine.guidance or dynamic.guidance = 'zero123'",
+            {
+                "errors": [
+                    {"loc": ["guidance_model"], "msg": "no guided stage", "type": "value_error"}
+                ]
+            },
+        )
+    if opts.guidance_model is None:
+        opts = opts.model_copy(update={"guidance_model": names[0]})
     return opts
 
 
@@ -92,11 +135,14 @@ def check_prompt(opts: JobOptions, width: int | None, height: int | None) -> Non
 
 async def check_capable_worker(st: AppState, opts: JobOptions) -> None:
     """With ``require_gpu_worker``: 503 for a job that needs a GPU while no worker serves
-    the gpu queue (without it such a job waits there until one comes)."""
+    the gpu queue, or a guidance model while no worker holding it serves its queue (without
+    it such a job waits there until one comes)."""
     s = st.settings
     if not s.require_gpu_worker:
         return
-    gpu = [x for x in stages_for(opts, st) if s.capability(opts.preset, x) == "gpu"]
+    stages = stages_for(opts, st)
+    models = opts.stage_models()
+    gpu = [x for x in stages if s.capability(opts.preset, x) == "gpu" and x not in models]
     if gpu and await run_in_threadpool(queueing.serving_workers, st.rq, s, "gpu") == 0:
         raise ApiError(
             ErrorCode.no_capable_worker,
@@ -104,6 +150,16 @@ async def check_capable_worker(st: AppState, opts: JobOptions) -> None:
             "or use the 'preview' preset",
             {"capability": "gpu", "stages": gpu},
         )
+    guided = [x for x in stages if x in models]
+    if guided and opts.guidance_model is not None:
+        model = opts.guidance_model
+        if await run_in_threadpool(queueing.serving_workers, st.rq, s, "gpu", model) == 0:
+            raise ApiError(
+                ErrorCode.no_capable_worker,
+                f"guidance model {model!r} needs a GPU worker that holds it (DM4D_MODELS on "
+                "the worker) and none is running; try later or leave guidance off",
+                {"capability": "gpu", "model": model, "stages": guided},
+            )
 
 
 def stages_for(opts: JobOptions, st: AppState) -> list[str]:

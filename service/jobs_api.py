@@ -186,6 +186,7 @@ def too_many_jobs(st: AppState) -> ApiError:
             ErrorCode.frame_too_large,
             ErrorCode.prompt_outside_frame,
             ErrorCode.webhook_not_allowed,
+            ErrorCode.guidance_unavailable,
             ErrorCode.too_many_jobs,
             ErrorCode.no_capable_worker,
         ),
@@ -299,6 +300,7 @@ async def _enqueue(st: AppState, rec: JobRecord) -> None:
             rec.stages,
             rec.generation,
             rec.options.preset,
+            rec.options.stage_models(),
         )
     except Exception as exc:
         log.exception("enqueue failed for job %s", rec.id)
@@ -423,6 +425,8 @@ async def cancel_job(request: Request, rec: OwnedJob, st: State, response: Respo
         ErrorCode.job_not_retryable,
         ErrorCode.too_many_jobs,
         ErrorCode.disk_quota_exceeded,
+        ErrorCode.invalid_options,
+        ErrorCode.guidance_unavailable,
     ),
 )
 async def retry_job(request: Request, rec: OwnedJob, st: State) -> JobPublic:
@@ -438,6 +442,7 @@ async def retry_job(request: Request, rec: OwnedJob, st: State) -> JobPublic:
             "the job's files were deleted (retention); create a new job",
             {"deleted": sorted(rec.expired)},
         )
+    job_input.check_guidance(rec.options, st.settings.model_names)  # still registered?
     if await st.store.active_count(rec.owner) >= st.settings.max_active_jobs_per_key:
         raise too_many_jobs(st)
     quota = await job_input.owner_quota(st, rec.owner)

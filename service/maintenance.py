@@ -40,6 +40,11 @@ class Maintenance:
         self._lock = st.store.r.register_script(_LOCK_LUA)
         self._next_sweep = 0.0
         self.holding = False
+        # set from any thread (``stop``): the loop ends at its next pass and lets the lock
+        # go, even where the server's own shutdown never reaches the lifespan's end (a
+        # forced exit with streams still open)
+        self.stopping = False
+        self._closed = False
 
     async def tick(self) -> None:
         key = self.st.store.keys.maintenance_lock()
@@ -52,8 +57,16 @@ class Maintenance:
             self._next_sweep = now + self.st.settings.sweep_interval_s
             await retention.sweep(self.st)
 
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def stop(self) -> None:
+        """Ask the loop to end (thread-safe: a flag the loop reads on every pass)."""
+        self.stopping = True
+
     async def run(self) -> None:
-        while True:
+        while not self.stopping:
             try:
                 await self.tick()
             except RedisError as exc:  # Redis restarts: carry on when it is back
@@ -61,8 +74,12 @@ class Maintenance:
             except Exception:
                 log.exception("maintenance pass failed")
             await asyncio.sleep(self.st.settings.webhook_poll_s)
+        await self.close()
 
     async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
         await self.dispatcher.close()
         if self.holding:
             with contextlib.suppress(RedisError):

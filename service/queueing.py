@@ -10,6 +10,7 @@ named by its dotted path, so the service never imports the worker (or torch).
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from typing import Any
 
@@ -20,7 +21,14 @@ from rq.job import Job
 from rq.serializers import JSONSerializer
 
 from api_schema import WorkerPublic
-from api_schema.chain import CAPABILITIES, Capability, job_id_of, queue_name, rq_job_id
+from api_schema.chain import (
+    CAPABILITIES,
+    Capability,
+    job_id_of,
+    model_queue_name,
+    queue_name,
+    rq_job_id,
+)
 from api_schema.chain import cancel_pending as cancel_pending  # re-export
 from service.settings import ServiceSettings
 
@@ -38,8 +46,11 @@ def stage_retry(settings: ServiceSettings) -> Retry:
     )
 
 
-def _queue(conn: redis.Redis, settings: ServiceSettings, cap: str) -> Queue:
-    return Queue(queue_name(settings.queue, cap), connection=conn, serializer=JSONSerializer)
+def _queue(
+    conn: redis.Redis, settings: ServiceSettings, cap: str, model: str | None = None
+) -> Queue:
+    name = model_queue_name(settings.queue, model) if model else queue_name(settings.queue, cap)
+    return Queue(name, connection=conn, serializer=JSONSerializer)
 
 
 def enqueue_chain(
@@ -49,13 +60,17 @@ def enqueue_chain(
     stages: list[str],
     generation: int,
     preset: str = "preview",
+    models: Mapping[str, str] | None = None,
 ) -> list[str]:
-    """Each stage goes to the queue of its capability (``ServiceSettings.capability``);
-    ``depends_on`` chains them across queues."""
+    """Each stage goes to the queue of its capability (``ServiceSettings.capability``), a
+    stage in ``models`` (stage -> guidance model, ``JobOptions.stage_models``) to the queue
+    of its model (``<queue>-gpu-<model>``: GPU workers holding it); ``depends_on`` chains
+    them across queues."""
     prev: Job | None = None
     ids: list[str] = []
     for stage in stages:
-        q = _queue(conn, settings, settings.capability(preset, stage))
+        model = (models or {}).get(stage)
+        q = _queue(conn, settings, settings.capability(preset, stage), model)
         job = q.enqueue_call(
             TASK,
             args=(job_id, stage),
@@ -76,13 +91,15 @@ def enqueue_chain(
 def queue_report(
     conn: redis.Redis, settings: ServiceSettings, scan: int = 1000
 ) -> dict[str, tuple[int, float | None, int]]:
-    """Per capability queue: (stages waiting, seconds the oldest of them has waited, live
-    workers serving it), for autoscalers. The age is over the first ``scan`` waiting
-    stages (retries go to the front, so the oldest is not always the first)."""
+    """Per capability queue, and per registered guidance model's queue (``gpu-<model>``):
+    (stages waiting, seconds the oldest of them has waited, live workers serving it), for
+    autoscalers. The age is over the first ``scan`` waiting stages (retries go to the
+    front, so the oldest is not always the first)."""
     now = datetime.now(UTC)
     out: dict[str, tuple[int, float | None, int]] = {}
-    for cap in CAPABILITIES:
-        q = _queue(conn, settings, cap)
+    queues: list[tuple[str, Queue]] = [(c, _queue(conn, settings, c)) for c in CAPABILITIES]
+    queues += [(f"gpu-{m}", _queue(conn, settings, "gpu", m)) for m in settings.model_names]
+    for label, q in queues:
         ids = q.get_job_ids(0, scan - 1)
         times = [
             _aware(j.enqueued_at)
@@ -91,13 +108,16 @@ def queue_report(
         ]
         oldest = min((t for t in times if t is not None), default=None)
         age = (now - oldest).total_seconds() if oldest else None
-        out[cap] = (int(q.count), age, len(Worker.all(connection=conn, queue=q)))
+        out[label] = (int(q.count), age, len(Worker.all(connection=conn, queue=q)))
     return out
 
 
-def serving_workers(conn: redis.Redis, settings: ServiceSettings, cap: Capability) -> int:
-    """Live workers that take work from the queue of ``cap``."""
-    return len(Worker.all(connection=conn, queue=_queue(conn, settings, cap)))
+def serving_workers(
+    conn: redis.Redis, settings: ServiceSettings, cap: Capability, model: str | None = None
+) -> int:
+    """Live workers that take work from the queue of ``cap`` (of guidance ``model``: the
+    GPU workers that hold it)."""
+    return len(Worker.all(connection=conn, queue=_queue(conn, settings, cap, model)))
 
 
 def list_workers(conn: redis.Redis, settings: ServiceSettings) -> list[WorkerPublic]:
@@ -133,14 +153,16 @@ def forget_worker(conn: redis.Redis, name: str) -> None:
         w.register_death()
 
 
-def release_scheduler_lock(conn: redis.Redis, queue: str) -> None:
-    """Drop the RQ scheduler locks of the capability queues of ``queue``: a reaper killed
-    with SIGKILL leaves them for a minute, and the restarted reaper would not enqueue
-    scheduled retries until then. Only for a deployment with one reaper (``dm4d serve``),
-    restarting it."""
+def release_scheduler_lock(conn: redis.Redis, queue: str, models: Sequence[str] = ()) -> None:
+    """Drop the RQ scheduler locks of the capability queues of ``queue`` (and of the queues
+    of guidance ``models``): a reaper killed with SIGKILL leaves them for a minute, and the
+    restarted reaper would not enqueue scheduled retries until then. Only for a deployment
+    with one reaper (``dm4d serve``), restarting it."""
     from rq.scheduler import RQScheduler
 
-    conn.delete(*(RQScheduler.get_locking_key(queue_name(queue, c)) for c in CAPABILITIES))
+    names = [queue_name(queue, c) for c in CAPABILITIES]
+    names += [model_queue_name(queue, m) for m in models]
+    conn.delete(*(RQScheduler.get_locking_key(n) for n in names))
 
 
 def _aware(t: datetime | None) -> datetime | None:

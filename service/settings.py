@@ -19,6 +19,7 @@ from pydantic_settings import NoDecode, SettingsConfigDict
 from api_schema import STAGE_NAMES
 from api_schema.blobstore import StoreSettings
 from api_schema.chain import Capability
+from api_schema.jobs import model_registry, model_registry_names
 
 DEFAULT_STAGE_TIMEOUTS: dict[str, int] = {
     "preprocess": 900,
@@ -140,6 +141,12 @@ class ServiceSettings(StoreSettings):
         description="local matting models jobs may pick by name: 'name=/path/model.onnx,...' "
         "(the workers need the same setting; files are never downloaded)",
     )
+    models: str = Field(
+        default="",
+        description="guidance models (Zero123-family diffusers folders) jobs may pick by "
+        "name: 'zero123xl=/models/zero123-xl,...'; the API checks names only, the GPU "
+        "workers that hold a model set the same name (docs/guidance.md)",
+    )
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     queue: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
     key_prefix: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
@@ -231,6 +238,12 @@ class ServiceSettings(StoreSettings):
             return [s.strip() for s in v.split(",") if s.strip()]
         return v
 
+    @field_validator("models")
+    @classmethod
+    def _model_registry(cls, v: str) -> str:
+        model_registry(v, strict=True)  # DM4D_MODELS must be name=path items
+        return v
+
     @field_validator("webhook_allow_networks")
     @classmethod
     def _networks(cls, v: list[str]) -> list[str]:
@@ -299,6 +312,11 @@ class ServiceSettings(StoreSettings):
             seconds=self.max_input_seconds_paper if paper else self.max_input_seconds_preview,
             pixels=self.max_input_pixels_paper if paper else self.max_input_pixels_preview,
         )
+
+    @property
+    def model_names(self) -> list[str]:
+        """The guidance models registered in ``DM4D_MODELS``, in order (names only)."""
+        return model_registry_names(self.models)
 
     def capability(self, preset: str, stage: str) -> Capability:
         """Which workers run ``stage`` of a ``preset`` job (its RQ queue)."""

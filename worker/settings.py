@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import AliasChoices, Field
+from pydantic import AliasChoices, Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from api_schema.blobstore import StoreSettings
-from api_schema.chain import CAPABILITIES, queue_name
+from api_schema.chain import CAPABILITIES, model_queue_name, queue_name
+from api_schema.jobs import model_registry, model_registry_names
 
 
 class WorkerSettings(StoreSettings):
@@ -24,6 +25,12 @@ class WorkerSettings(StoreSettings):
     matting_models: str = Field(
         default="",
         description="'name=/path/model.onnx,...': matting models a job may pick by name",
+    )
+    models: str = Field(
+        default="",
+        description="'name=/models/folder,...': the guidance models (Zero123-family "
+        "diffusers folders) this worker holds; a worker serving gpu also takes the stages "
+        "that need one of them (queue <queue>-gpu-<name>), and maps the name to the folder",
     )
     queue: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
     serves: str = Field(
@@ -73,17 +80,35 @@ class WorkerSettings(StoreSettings):
         default=20.0, gt=0.0, description="the reaper kills a stage that ignores a cancel this long"
     )
 
+    @field_validator("models")
+    @classmethod
+    def _model_registry(cls, v: str) -> str:
+        model_registry(v, strict=True)  # DM4D_MODELS must be name=path items
+        return v
+
     @property
     def jobs_dir(self) -> Path:
         return self.data_dir / "jobs"
 
     @property
+    def model_queues(self) -> list[str]:
+        """The queues of the guidance models in ``models`` (``<queue>-gpu-<name>``)."""
+        return [model_queue_name(self.queue, m) for m in model_registry_names(self.models)]
+
+    @property
     def queues(self) -> list[str]:
-        """The RQ queues of ``serves``, preferred first."""
+        """The RQ queues of ``serves``, preferred first; serving gpu, the queues of the
+        models it holds come right before the gpu queue (that work only it can do)."""
         caps = [c for c in self.serves.split(",") if c in CAPABILITIES]
-        return [queue_name(self.queue, c) for c in dict.fromkeys(caps)]
+        out = []
+        for c in dict.fromkeys(caps):
+            if c == "gpu":
+                out += self.model_queues
+            out.append(queue_name(self.queue, c))
+        return out
 
     @property
     def all_queues(self) -> list[str]:
-        """Every capability's queue (the reaper looks after all of them)."""
-        return [queue_name(self.queue, c) for c in CAPABILITIES]
+        """Every capability's queue and those of ``models`` (the reaper looks after all of
+        them: give it the same DM4D_MODELS as the API)."""
+        return [queue_name(self.queue, c) for c in CAPABILITIES] + self.model_queues

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from api_schema import JobOptions
+from api_schema.jobs import model_registry
 from pipeline import fileio
 
 if TYPE_CHECKING:
@@ -22,9 +23,14 @@ def _pipeline(module: str) -> Any:
     return importlib.import_module(module)
 
 
-def build_config(options: JobOptions, matting_models: str = "") -> PipelineConfig:
-    """The pipeline config of a job: the preset, then the client's overrides. A matting
-    model is chosen by name from the ``matting_models`` registry (never a client path)."""
+def build_config(
+    options: JobOptions, matting_models: str = "", models: str = "", stage: str | None = None
+) -> PipelineConfig:
+    """The pipeline config of a job (for ``stage``; None: every stage): the preset, then the
+    client's overrides. A matting model is chosen by name from the ``matting_models``
+    registry, the guidance model (``guidance.model_path``) from ``models`` (DM4D_MODELS),
+    never a client path. A guided stage whose model this worker does not hold is
+    GuidanceUnavailable; the job's other stages run without the path."""
     preset = _pipeline("pipeline.config").preset
     overrides: dict[str, Any] = {}
     for field, key in JobOptions.config_keys().items():
@@ -37,6 +43,17 @@ def build_config(options: JobOptions, matting_models: str = "") -> PipelineConfi
         overrides["preprocess.matting_model_path"] = str(
             matting.resolve_model(options.matting_model, registry)
         )
+    if options.guidance_model is not None:
+        name = options.guidance_model
+        held = model_registry(models)
+        if name in held:
+            overrides["guidance.model_path"] = held[name]
+        elif stage is None or stage in options.stage_models():
+            errors = _pipeline("pipeline.stages.errors")
+            raise errors.GuidanceUnavailable(
+                f"guidance model {name!r} is not registered on this worker (DM4D_MODELS); "
+                f"registered: {', '.join(held) or 'none'}"
+            )
     config: PipelineConfig = preset(options.preset)
     return config.with_overrides(overrides) if overrides else config
 

@@ -156,7 +156,7 @@ class StageTask:
                     f"the pipeline has no {stage!r} stage",
                     rq_job,
                 )
-            config = build_config(rec.options, s.matting_models)
+            config = build_config(rec.options, s.matting_models, s.models, stage)
             write_config(job_dir, config)
         except runner.deterministic as exc:  # e.g. an unknown matting model
             code = str(getattr(exc, "code", ErrorCode.stage_failed.value))

@@ -74,6 +74,13 @@ class LiveApi:
         return httpx.Client(base_url=self.url, headers=headers, timeout=30)
 
     def stop(self) -> None:
+        maintenance = getattr(self.app.state, "maintenance", None)
+        if maintenance is not None:
+            # first, so that its Redis lock is free for the next test whatever uvicorn does
+            maintenance.stop()
+            deadline = time.monotonic() + 5
+            while not maintenance.closed and time.monotonic() < deadline:
+                time.sleep(0.02)
         self.server.should_exit = True
         self.thread.join(10)
         if self.thread.is_alive():
@@ -232,6 +239,24 @@ def wait_job(c: httpx.Client, job_id: str, pred: object, timeout: float = 30.0) 
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out; job is {job}")
         time.sleep(0.05)
+
+
+def assert_waiting(c: httpx.Client, job_id: str, ran: str, waits: str) -> dict:
+    """The job is running, ``ran`` is the last stage it ran and ``waits`` (its next stage,
+    waiting in its queue) has produced nothing; the job."""
+    job = dict(c.get(f"/v1/jobs/{job_id}").json())
+    assert job["state"] == "running" and job["stage"] == ran, job
+    assert not [a for a in job["artifacts"] if a["stage"] == waits], job
+    return job
+
+
+def gauge(text: str, name: str, queue: str) -> float:
+    """The value of ``name{queue="..."}`` in a /metrics text."""
+    import re
+
+    m = re.search(rf'^{name}{{queue="{queue}"}} ([0-9.]+)$', text, re.M)
+    assert m, text
+    return float(m.group(1))
 
 
 def post_video(c: httpx.Client, video: Path, **options: object) -> httpx.Response:

@@ -5,20 +5,13 @@ while no GPU worker is registered."""
 
 from __future__ import annotations
 
-import re
 import time
 from pathlib import Path
 
 import pytest
-from svc_stack import Stack, post_video, wait_job
+from svc_stack import Stack, assert_waiting, gauge, post_video, wait_job
 
 pytestmark = pytest.mark.redis
-
-
-def _gauge(text: str, name: str, queue: str) -> float:
-    m = re.search(rf'^{name}{{queue="{queue}"}} ([0-9.]+)$', text, re.M)
-    assert m, text
-    return float(m.group(1))
 
 
 def test_gpu_stages_wait_for_a_gpu_worker(stack: Stack, videos: dict[str, Path]) -> None:
@@ -28,25 +21,23 @@ def test_gpu_stages_wait_for_a_gpu_worker(stack: Stack, videos: dict[str, Path])
         assert paper.status_code == 201, paper.text
         paper_id = paper.json()["id"]
         # preprocess is a CPU stage; coarse (a GPU stage of the paper preset) then waits
-        job = wait_job(c, paper_id, lambda j: j["stage"] == "preprocess" and j["progress"] > 0)
+        wait_job(c, paper_id, lambda j: j["stage"] == "preprocess" and j["progress"] > 0)
         time.sleep(1.0)
         preview_id = post_video(c, videos["good"], refine_steps=2, dynamic_steps=2).json()["id"]
         done = wait_job(c, preview_id, lambda j: j["state"] == "succeeded", 40)
         assert "export/result.usdc" in {a["name"] for a in done["artifacts"]}
-        job = c.get(f"/v1/jobs/{paper_id}").json()
-        assert job["state"] == "running" and job["stage"] == "preprocess", job
-        assert not [a for a in job["artifacts"] if a["stage"] == "coarse"]
+        assert_waiting(c, paper_id, "preprocess", "coarse")
         text = c.get("/metrics").text
-        assert _gauge(text, "dm4d_queue_depth", "gpu") == 1
-        assert _gauge(text, "dm4d_queue_depth", "cpu") == 0
-        assert _gauge(text, "dm4d_queue_oldest_age_seconds", "gpu") >= 1.0
-        assert _gauge(text, "dm4d_queue_workers", "cpu") == 1
-        assert _gauge(text, "dm4d_queue_workers", "gpu") == 0
+        assert gauge(text, "dm4d_queue_depth", "gpu") == 1
+        assert gauge(text, "dm4d_queue_depth", "cpu") == 0
+        assert gauge(text, "dm4d_queue_oldest_age_seconds", "gpu") >= 1.0
+        assert gauge(text, "dm4d_queue_workers", "cpu") == 1
+        assert gauge(text, "dm4d_queue_workers", "gpu") == 0
         workers = c.get("/v1/workers").json()["items"]
         assert [w["queues"] for w in workers] == [["dm4d"]]
 
         stack.start_worker(DM4D_SERVES="gpu")
-        job = wait_job(c, paper_id, lambda j: j["state"] == "succeeded", 40)
+        wait_job(c, paper_id, lambda j: j["state"] == "succeeded", 40)
         ran = {}
         for log in sorted(stack.data_dir.glob("worker-*.log")):
             ran[log.name] = log.read_text()
@@ -58,8 +49,8 @@ def test_gpu_stages_wait_for_a_gpu_worker(stack: Stack, videos: dict[str, Path])
             assert f"{paper_id}-g1-{stage}" not in gpu_log
         assert f"{paper_id}-g1-export" in ran["worker-0.log"]
         text = c.get("/metrics").text
-        assert _gauge(text, "dm4d_queue_depth", "gpu") == 0
-        assert _gauge(text, "dm4d_queue_oldest_age_seconds", "gpu") == 0
+        assert gauge(text, "dm4d_queue_depth", "gpu") == 0
+        assert gauge(text, "dm4d_queue_oldest_age_seconds", "gpu") == 0
 
 
 def test_refused_without_a_gpu_worker_when_the_operator_says_so(

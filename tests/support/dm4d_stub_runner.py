@@ -230,3 +230,16 @@ class FuncRunner:
 
 RUNNER = FuncRunner(deterministic=(StubFailure,))
 SPEC = "dm4d_stub_runner:RUNNER"  # the DM4D_STAGE_RUNNER value that loads it
+
+
+def recording_run_stage(job_dir: Path, stage: str, config: Any, **kw: Any) -> Path:
+    """``run_stage`` that first writes the config the stage got to
+    ``<job_dir>/stub-trace/<stage>.config.json`` (what the worker made of the options)."""
+    trace_dir = job_dir / "stub-trace"
+    trace_dir.mkdir(parents=True, exist_ok=True)
+    fileio.atomic_write_text(trace_dir / f"{stage}.config.json", config.model_dump_json())
+    return run_stage(job_dir, stage, config, **kw)
+
+
+RECORDING = FuncRunner(recording_run_stage, deterministic=(StubFailure,))
+RECORDING_SPEC = "dm4d_stub_runner:RECORDING"

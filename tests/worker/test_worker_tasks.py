@@ -341,3 +341,29 @@ def test_build_config_maps_the_prompt_and_resolves_matting_models_by_name(tmp_pa
     assert cfg.preprocess.matting_model_path == str(model)
     with pytest.raises(MattingUnavailable, match="unknown matting model 'nope'"):
         build_config(JobOptions(matting_model="nope"), f"rvm={model}")
+
+
+def test_build_config_maps_the_guidance_model_by_name_for_its_stages() -> None:
+    from api_schema import JobOptions
+    from pipeline.stages.errors import GuidanceUnavailable
+
+    opts = JobOptions(refine_guidance="zero123", guidance_model="xl")
+    held = "stable=/m/sz123, xl=/m/zero123-xl"
+    cfg = build_config(opts, models=held, stage="refine")
+    assert (cfg.refine.guidance, cfg.guidance.model_path) == ("zero123", "/m/zero123-xl")
+    assert cfg.dynamic.guidance == "none"
+    # a worker without the model runs the job's other stages; the guided one fails clearly
+    assert build_config(opts, models="", stage="preprocess").guidance.model_path is None
+    with pytest.raises(GuidanceUnavailable, match="'xl' is not registered on this worker"):
+        build_config(opts, models="stable=/m/sz123", stage="refine")
+
+
+def test_workers_serving_gpu_take_the_queues_of_the_models_they_hold() -> None:
+    models = "xl=/m/zero123-xl,stable=/m/sz123"
+    s = WorkerSettings(models=models)
+    assert s.queues == ["dm4d-gpu-xl", "dm4d-gpu-stable", "dm4d-gpu", "dm4d"]
+    assert WorkerSettings(models=models, serves="cpu").queues == ["dm4d"]
+    assert WorkerSettings(models=models, serves="cpu,gpu").queues[1:] == s.queues[:3]
+    assert s.all_queues == ["dm4d", "dm4d-gpu", "dm4d-gpu-xl", "dm4d-gpu-stable"]
+    with pytest.raises(ValueError, match="bad model name"):
+        WorkerSettings(models="x y=/m")

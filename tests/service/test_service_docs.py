@@ -29,7 +29,7 @@ def test_the_python_client_of_the_docs_runs(
     redis_url: str, tmp_path: Path, videos: dict[str, Path]
 ) -> None:
     code = block("python")
-    assert len(code.strip().splitlines()) <= 30
+    assert len(code.strip().splitlines()) <= 20  # the "a complete client in 20 lines"
     stack = Stack(
         redis_url, tmp_path / "data", webhook_allow_networks=["127.0.0.1/32"], webhook_poll_s=0.05
     )

@@ -20,7 +20,6 @@ background (the gap between two legs that the warped mask would keep filled). Me
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -28,7 +27,7 @@ import numpy as np
 from scipy import ndimage
 
 from pipeline.stages import bgmodel
-from pipeline.stages.pixels import as_float_rgb, disk
+from pipeline.stages.pixels import as_float_rgb, disk, keep_large_components
 from pipeline.tracking.flow import to_uint8
 
 # Share of the sampled flow a pair's homography must explain within 1 px: consecutive
@@ -130,25 +129,13 @@ def _warp_mask(mask: np.ndarray, m: np.ndarray) -> np.ndarray:
 def _clean(m: np.ndarray, radius: int) -> np.ndarray:
     """Open, drop specks (components under 1 % of the largest); several parts stay (the
     object and another mover), and no hole is filled (the gap between two legs)."""
-    out = ndimage.binary_opening(m, disk(radius))
-    lab, n = ndimage.label(out)
-    if n > 1:
-        sizes = ndimage.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
-        out = np.isin(lab, np.flatnonzero(sizes >= 0.01 * sizes.max()) + 1)
-    return out
+    return keep_large_components(ndimage.binary_opening(m, disk(radius)), 0.01)
 
 
 def _median(stack: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-pixel median and noise over the kept samples; also how many were kept."""
-    n = keep.sum(0)
-    data = np.where(keep[..., None], stack, np.nan)
-    with warnings.catch_warnings():  # all-NaN pixels (no view) stay NaN -> 0, not modelled
-        warnings.simplefilter("ignore", RuntimeWarning)
-        bg = np.nanmedian(data, axis=0)
-        mad = np.nanmedian(np.abs(data - bg[None]), axis=0)
-    noise = np.sqrt(np.mean((1.4826 * np.nan_to_num(mad)) ** 2, axis=-1))
-    noise = np.maximum(noise, bgmodel.NOISE_FLOOR)
-    return np.nan_to_num(bg).astype(np.float32), noise.astype(np.float32), n
+    """``bgmodel.masked_median`` of the kept views, and how many views each pixel kept."""
+    bg, noise = bgmodel.masked_median(stack, keep)
+    return bg, noise, keep.sum(0)
 
 
 @dataclass(frozen=True)

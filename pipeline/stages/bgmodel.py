@@ -28,6 +28,7 @@ of the sampled frames is that background, whatever its texture (the uniform-bord
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -178,15 +179,30 @@ def temporal_background(
         keep = ~ex
         enough = keep.sum(0) >= min(3, (t + 1) // 2)
         keep |= ~enough[None]
-        data = np.where(keep[..., None], stack, np.nan)
+        return masked_median(stack, keep, noise_floor)
+    bg = np.median(stack, axis=0)
+    mad = np.median(np.abs(stack - bg[None]), axis=0)
+    return bg.astype(np.float32), _noise(mad, noise_floor)
+
+
+def _noise(mad: np.ndarray, noise_floor: float) -> np.ndarray:
+    """Per-pixel std from the per-channel MAD [..., 3]: 1.4826 x MAD, RMS over channels."""
+    noise = np.sqrt(np.mean((1.4826 * mad) ** 2, axis=-1))
+    return np.maximum(noise, float(noise_floor)).astype(np.float32)
+
+
+def masked_median(
+    stack: np.ndarray, keep: np.ndarray, noise_floor: float = NOISE_FLOOR
+) -> tuple[np.ndarray, np.ndarray]:
+    """(median float32 [H, W, 3], noise float32 [H, W]) over the samples of ``stack``
+    [N, H, W, 3] that ``keep`` [N, H, W] marks; a pixel with none kept gets 0 and the
+    noise floor (callers count their samples)."""
+    data = np.where(keep[..., None], stack, np.nan)
+    with warnings.catch_warnings():  # all-NaN pixels stay NaN -> 0
+        warnings.simplefilter("ignore", RuntimeWarning)
         bg = np.nanmedian(data, axis=0)
         mad = np.nanmedian(np.abs(data - bg[None]), axis=0)
-    else:
-        bg = np.median(stack, axis=0)
-        mad = np.median(np.abs(stack - bg[None]), axis=0)
-    noise = np.sqrt(np.mean((1.4826 * mad) ** 2, axis=-1))
-    noise = np.maximum(noise, float(noise_floor))
-    return bg.astype(np.float32), noise.astype(np.float32)
+    return np.nan_to_num(bg).astype(np.float32), _noise(np.nan_to_num(mad), noise_floor)
 
 
 def difference_score(

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 
 
 def check_rgb(name: str, img: Any) -> None:
@@ -26,3 +27,12 @@ def disk(r: int) -> np.ndarray:
     """Boolean disc structuring element of radius ``r`` ([2r+1, 2r+1])."""
     y, x = np.mgrid[-r : r + 1, -r : r + 1]
     return x * x + y * y <= r * r + r
+
+
+def keep_large_components(m: np.ndarray, frac: float) -> np.ndarray:
+    """``m`` without its connected components smaller than ``frac`` of the largest one."""
+    lab, n = ndimage.label(m)
+    if n <= 1:
+        return m.astype(bool)
+    sizes = ndimage.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
+    return np.isin(lab, np.flatnonzero(sizes >= frac * sizes.max()) + 1)

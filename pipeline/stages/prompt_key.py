@@ -20,7 +20,7 @@ from scipy import ndimage
 
 from pipeline.stages.errors import NoForeground
 from pipeline.stages.masks import largest_component
-from pipeline.stages.pixels import disk
+from pipeline.stages.pixels import disk, keep_large_components
 from pipeline.tracking.flow import dense_flow
 
 log = logging.getLogger("pipeline.stages.prompt")  # the prompt's logger, as before the split
@@ -191,11 +191,7 @@ def _clean(m: np.ndarray, prompt: Prompt | None = None, scale: float = 1.0) -> n
     """Open, then keep the components of at least 10 % of the largest one. No closing and
     no hole filling: a gap that closes for a frame (two legs crossing) must open again."""
     radius = max(1, int(round(0.006 * min(m.shape))))
-    out = ndimage.binary_opening(m, disk(radius))
-    lab, n = ndimage.label(out)
-    if n > 1:
-        sizes = ndimage.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
-        out = np.isin(lab, np.flatnonzero(sizes >= 0.1 * sizes.max()) + 1)
+    out = keep_large_components(ndimage.binary_opening(m, disk(radius)), 0.1)
     if not out.any():
         out = largest_component(m)
     if prompt is not None and prompt.fg_points:

@@ -276,7 +276,12 @@ def test_killed_redis_comes_back_and_workers_ride_it_out(
         ready = c.get("/readyz").json()
     assert ready["restarts"] == {"redis": 1, "api": 0, "worker-0": 0, "reaper": 0}
     assert s.pids()["worker-0"] == before["worker-0"]
-    assert "lost Redis" in (s.data / "logs" / "worker-0.log").read_text()
+    # Whether the worker saw the outage depends on timing: redis-py reconnects once on its
+    # own, so a Redis back before the worker's next call is never noticed. An outage it did
+    # see is logged once and closed once, and nothing in its log is an unhandled error.
+    worker_log = (s.data / "logs" / "worker-0.log").read_text()
+    assert worker_log.count("lost Redis") == worker_log.count("Redis is back"), worker_log
+    assert "Traceback" not in worker_log, worker_log
     assert s.stop() == 0
 
 

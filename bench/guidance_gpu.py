@@ -14,9 +14,10 @@ tiny random-weight model is written to a temp folder, real weights come from ``-
    views), CUDA-synchronised medians over ``--repeats`` after one warm-up, and the peak
    GPU memory. Scene: ``sphere_gaussians(120_000)`` (the paper preset's 20k faces × 6).
 2. A short ``paper``-preset job on the synthetic ``twist`` scene (32 frames, 512²) with
-   ``refine.guidance`` and ``dynamic.guidance`` = zero123 and ``--job-steps`` steps in
-   coarse/refine/dynamic: wall time per stage and seconds per step. The tiny model's
-   guidance is noise; its job measures the cost, not the result.
+   the paper's static route (``coarse.method`` = gaussians) and ``coarse``/``refine``/
+   ``dynamic.guidance`` = zero123, ``--job-steps`` steps in coarse/refine/dynamic: wall
+   time per stage and seconds per step. The tiny model's guidance is noise; its job
+   measures the cost, not the result.
 
 ``--device cpu --res 64 --gaussians 2000 --job-steps 1`` is a smoke run for CPU machines.
 """
@@ -104,11 +105,15 @@ def paper_job(model_dir: Path, device: str, steps: int, res: int, work: Path) ->
         "device": device,
         "preprocess.resolution": res,
         "guidance.model_path": str(model_dir),
+        "coarse.method": "gaussians",
+        "coarse.guidance": "zero123",
         "refine.guidance": "zero123",
         "dynamic.guidance": "zero123",
         "refine.steps": steps,
         "dynamic.steps": steps,
         "coarse.gs_steps": steps,
+        # a few steps leave the random init's opacities: keep them for the mesh (a cost run)
+        "coarse.gs_prune_opacity": 0.5 if steps >= 300 else 0.01,
     }
     cfg = preset("paper")
     cfg = cfg.with_overrides({k: v for k, v in sets.items() if _has(cfg, k)})

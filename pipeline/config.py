@@ -20,84 +20,12 @@ from pipeline.config_preprocess import PreprocessConfig, _Section
 
 _T = TypeVar("_T")
 PresetName = Literal["preview", "paper"]
-StageName = Literal["preprocess", "coarse", "refine", "tracks", "dynamic", "export"]
+StageName = Literal["preprocess", "coarse", "refine", "tracks", "dynamic", "export", "evaluate"]
 STAGES: tuple[StageName, ...] = get_args(StageName)
-
-
-class CoarseConfig(_Section):
-    """Coarse mesh from the reference frame."""
-
-    method: Literal["inflate", "provided", "gaussians"] = Field(
-        "inflate",
-        description="inflate the silhouette, load coarse.mesh_path, or the paper's route: "
-        "free 3D Gaussians -> SuGaR regularisers -> Poisson mesh (docs/pipeline.md §2.2)",
-    )
-    mesh_path: str | None = Field(None, description="OBJ/PLY/GLB file for method=provided")
-    grid: int = Field(80, ge=16, le=1024, description="marching-cubes cells across the object")
-    inflation: float = Field(1.0, gt=0, le=4, description="depth scale of the height field")
-    smooth_iters: int = Field(8, ge=0, le=500, description="Taubin smoothing iterations")
-    target_faces: int = Field(
-        3000, ge=100, le=2_000_000, description="faces after decimation (6 Gaussians each)"
-    )
-    decimation: Literal["shortest_edge", "qslim"] = Field(
-        "shortest_edge",
-        description="edge collapse down to target_faces: shortest_edge keeps the edges near "
-        "one length (a tube keeps small triangles along its length, so it can bend); qslim "
-        "(quadric error) keeps the shape with fewer faces but leaves body-long needle "
-        "triangles on cylinders (docs/tracks.md §6)",
-    )
-    # method = gaussians (pipeline/stages/coarse_gaussians.py)
-    guidance: Literal["none", "zero123"] = Field(
-        "none",
-        description="SDS guidance on novel views of the Gaussians (none = reference view "
-        "only, the unseen back is unconstrained; zero123 is not wired into this stage yet)",
-    )
-    gs_steps: int = Field(600, ge=0, le=100_000, description="Adam steps (paper 3000)")
-    gs_init: int = Field(
-        4000, ge=16, le=1_000_000, description="random Gaussians in the bounding sphere at start"
-    )
-    gs_max: int = Field(
-        8000, ge=16, le=10_000_000, description="densification stops adding at this count"
-    )
-    gs_densify_every: int = Field(
-        100, ge=1, le=100_000, description="steps between densify-and-prune rounds (paper 100)"
-    )
-    gs_densify_until: float = Field(
-        0.5,
-        ge=0,
-        le=1,
-        description="fraction of the steps with densification (paper 1500 of 3000); the "
-        "SuGaR regularisers run after it",
-    )
-    gs_densify_fraction: float = Field(
-        0.2, gt=0, le=1, description="share of the Gaussians cloned or split per round"
-    )
-    gs_w_rgb: float = Field(1000.0, ge=0, description="reference RGB L2 weight (paper 1000)")
-    gs_w_mask: float = Field(500.0, ge=0, description="reference mask L2 weight (paper 500)")
-    gs_w_prior: float = Field(
-        100.0,
-        ge=0,
-        description="weight of a silhouette prior for what one view cannot see (not in the "
-        "paper): the front's depth from the inflation height field and a mirrored back "
-        "(mask and depth from the opposite view), as inflate assumes; without guidance "
-        "nothing else fixes the depth (0 = off)",
-    )
-    gs_w_entropy: float = Field(
-        1.0, ge=0, description="SuGaR binary-opacity (entropy) regulariser weight"
-    )
-    gs_w_density: float = Field(1.0, ge=0, description="SuGaR density regulariser weight")
-    gs_prune_opacity: float = Field(
-        0.5, gt=0, lt=1, description="Gaussians below this opacity are dropped before meshing"
-    )
-    gs_novel_views: int = Field(
-        1, ge=1, le=64, description="novel views rendered per step for the guidance term"
-    )
-    poisson_grid: int = Field(
-        64, ge=16, le=512, description="screened-Poisson grid cells across the object"
-    )
-    backend: Literal["auto", "cpu", "reference", "cuda"] = Field(
-        "auto", description="renderer backend of method=gaussians"
-    )
+# stages a run without an explicit end (``until``) leaves out: ``evaluate`` scores a result
+# (batch items, ``dm4d run --until evaluate``); a plain run makes one
+OPTIONAL_STAGES: tuple[StageName, ...] = ("evaluate",)
+DEFAULT_STAGES: tuple[StageName, ...] = tuple(s for s in STAGES if s not in OPTIONAL_STAGES)
 
 
 def _unit_interval(v: tuple[float, float] | None, info: ValidationInfo):
@@ -167,6 +95,91 @@ class _SdsSettings(_Section):
     )
 
     _t_ranges = field_validator("sds_t_range", "sds_t_range_end", "sds_anneal")(_unit_interval)
+
+
+class CoarseConfig(_SdsSettings):
+    """Coarse mesh from the reference frame (the SDS settings apply to method=gaussians with
+    guidance on; the paper's static-stage weight lambda_SDS^s = 0.1)."""
+
+    method: Literal["inflate", "provided", "gaussians"] = Field(
+        "inflate",
+        description="inflate the silhouette, load coarse.mesh_path, or the paper's route: "
+        "free 3D Gaussians -> SuGaR regularisers -> Poisson mesh (docs/pipeline.md §2.2)",
+    )
+    mesh_path: str | None = Field(None, description="OBJ/PLY/GLB file for method=provided")
+    grid: int = Field(80, ge=16, le=1024, description="marching-cubes cells across the object")
+    inflation: float = Field(1.0, gt=0, le=4, description="depth scale of the height field")
+    smooth_iters: int = Field(8, ge=0, le=500, description="Taubin smoothing iterations")
+    target_faces: int = Field(
+        3000, ge=100, le=2_000_000, description="faces after decimation (6 Gaussians each)"
+    )
+    decimation: Literal["shortest_edge", "qslim"] = Field(
+        "shortest_edge",
+        description="edge collapse down to target_faces: shortest_edge keeps the edges near "
+        "one length (a tube keeps small triangles along its length, so it can bend); qslim "
+        "(quadric error) keeps the shape with fewer faces but leaves body-long needle "
+        "triangles on cylinders (docs/tracks.md §6)",
+    )
+    # method = gaussians (pipeline/stages/coarse_gaussians.py)
+    guidance: Literal["none", "zero123"] = Field(
+        "none",
+        description="SDS guidance on novel views of the Gaussians of method=gaussians (none = "
+        "reference view only, the unseen back is unconstrained; zero123 needs "
+        "guidance.model_path, docs/guidance.md)",
+    )
+    sds_t_range: tuple[float, float] = Field(
+        (0.02, 0.98),
+        description="diffusion timesteps drawn at the start, as fractions of the model's "
+        "training steps (from scratch: DreamGaussian's 0.02-0.98)",
+    )
+    sds_t_range_end: tuple[float, float] | None = Field(
+        (0.02, 0.5),
+        description="timestep range at the end of the annealing: the noise level falls as "
+        "the shape settles (None = constant)",
+    )
+    gs_steps: int = Field(600, ge=0, le=100_000, description="Adam steps (paper 3000)")
+    gs_init: int = Field(
+        4000, ge=16, le=1_000_000, description="random Gaussians in the bounding sphere at start"
+    )
+    gs_max: int = Field(
+        8000, ge=16, le=10_000_000, description="densification stops adding at this count"
+    )
+    gs_densify_every: int = Field(
+        100, ge=1, le=100_000, description="steps between densify-and-prune rounds (paper 100)"
+    )
+    gs_densify_until: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="fraction of the steps with densification (paper 1500 of 3000); the "
+        "SuGaR regularisers run after it",
+    )
+    gs_densify_fraction: float = Field(
+        0.2, gt=0, le=1, description="share of the Gaussians cloned or split per round"
+    )
+    gs_w_rgb: float = Field(1000.0, ge=0, description="reference RGB L2 weight (paper 1000)")
+    gs_w_mask: float = Field(500.0, ge=0, description="reference mask L2 weight (paper 500)")
+    gs_w_prior: float = Field(
+        100.0,
+        ge=0,
+        description="weight of a silhouette prior for what one view cannot see (not in the "
+        "paper): the front's depth from the inflation height field and a mirrored back "
+        "(mask and depth from the opposite view), as inflate assumes; without guidance "
+        "nothing else fixes the depth (0 = off)",
+    )
+    gs_w_entropy: float = Field(
+        1.0, ge=0, description="SuGaR binary-opacity (entropy) regulariser weight"
+    )
+    gs_w_density: float = Field(1.0, ge=0, description="SuGaR density regulariser weight")
+    gs_prune_opacity: float = Field(
+        0.5, gt=0, lt=1, description="Gaussians below this opacity are dropped before meshing"
+    )
+    poisson_grid: int = Field(
+        64, ge=16, le=512, description="screened-Poisson grid cells across the object"
+    )
+    backend: Literal["auto", "cpu", "reference", "cuda"] = Field(
+        "auto", description="renderer backend of method=gaussians"
+    )
 
 
 class RefineConfig(_SdsSettings):
@@ -492,6 +505,37 @@ class ExportConfig(_Section):
     crf: int = Field(20, ge=0, le=51, description="H.264 quality of preview.mp4 (lower = better)")
 
 
+class EvaluateConfig(_Section):
+    """The evaluate stage (docs/evaluation.md): metrics of a result against the input and,
+    when ``<job>/truth/`` is there, against ground truth. The learned metrics run only from
+    local weights the operator registers; without them they are reported as absent."""
+
+    lpips_path: str | None = Field(
+        None,
+        description="local LPIPS (AlexNet, v0.1) weights: a folder with lpips_alex.pt, or "
+        "alexnet.pth + alex.pth (docs/evaluation.md); None = LPIPS absent",
+    )
+    clip_path: str | None = Field(
+        None,
+        description="local CLIP model folder in the Hugging Face layout (CLIPModel + image "
+        "processor); None = CLIP score absent",
+    )
+    fvd_path: str | None = Field(
+        None,
+        description="local TorchScript video feature model (I3D-like) for FVD, a file or a "
+        "folder holding one; None = FVD absent",
+    )
+    chamfer_samples: int = Field(
+        20_000,
+        ge=100,
+        le=1_000_000,
+        description="surface samples per mesh for Chamfer distance and normal consistency",
+    )
+    backend: Literal["auto", "cpu", "reference", "cuda"] = Field(
+        "auto", description="renderer backend of the evaluation renders"
+    )
+
+
 class PipelineConfig(_Section):
     """Everything a job needs to run. ``preset`` records where the defaults came from."""
 
@@ -505,6 +549,7 @@ class PipelineConfig(_Section):
     tracks: TracksConfig = TracksConfig()
     dynamic: DynamicConfig = DynamicConfig()
     export: ExportConfig = ExportConfig()
+    evaluate: EvaluateConfig = EvaluateConfig()
     guidance: GuidanceConfig = GuidanceConfig()
 
     def stage_hash(self, stage: StageName) -> str:

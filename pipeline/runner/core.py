@@ -4,6 +4,8 @@ manifests last.
 Job folder layout::
 
     <job_dir>/input/<original name>      the user's video, frame folder or zip (copied once)
+    <job_dir>/truth/                     ground truth to score against (optional; read by
+                                         the evaluate stage, docs/evaluation.md)
     <job_dir>/input.json                 its name, size, mtime and sha256 (hash cache)
     <job_dir>/config.json                the PipelineConfig of the latest run
     <job_dir>/<stage>/manifest.json      written last: the stage's done marker
@@ -13,7 +15,14 @@ Job folder layout::
 A stage is skipped when its manifest records the same config hash
 (``PipelineConfig.stage_hash``), the same input hashes (sha256 of the previous stages'
 manifests, which list their artifacts' hashes; for preprocess, of the input itself), the
-same code version, and its artifacts still hash as recorded.
+same code version, and its artifacts still hash as recorded. The manifest also records
+the stage's wall time (``seconds``) and peak memory: ``peak_rss_mb`` (the process's peak
+resident set, ``getrusage``; a process that ran earlier stages carries their peak) and
+``peak_cuda_mb`` (``torch.cuda.max_memory_allocated`` since the stage started; None when
+the stage never used CUDA).
+
+A run without ``until`` runs the stages of ``DEFAULT_STAGES`` (all but ``evaluate``); with
+``until`` every stage up to it.
 """
 
 from __future__ import annotations
@@ -25,7 +34,9 @@ import importlib.util
 import json
 import logging
 import os
+import resource
 import shutil
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from functools import lru_cache
@@ -34,7 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import fileio
-from pipeline.config import STAGES, PipelineConfig
+from pipeline.config import DEFAULT_STAGES, STAGES, PipelineConfig
 from pipeline.deform.errors import DeformError
 from pipeline.export.errors import ExportError
 from pipeline.geometry.inflate import InflateError
@@ -70,6 +81,8 @@ LAYER_ERRORS: dict[type[ValueError], str] = {
 }
 INPUT_DIR = "input"
 INPUT_FIELD = "input_path"  # the Inputs field that receives <job_dir>/input/<name>
+TRUTH_DIR = "truth"
+TRUTH_FIELD = "truth_path"  # the Inputs field that receives <job_dir>/truth (None if absent)
 
 
 @dataclass(frozen=True)
@@ -77,7 +90,8 @@ class StageSpec:
     """How to run one stage: its ``run`` and ``load`` functions and its ``Inputs`` type.
 
     ``inputs`` is a dataclass whose fields are named after the stages whose artifacts it
-    takes (plus ``input_path`` for the stage that reads the user's input).
+    takes (plus ``input_path`` for the stage that reads the user's input, ``truth_path``
+    for one that reads the optional ground truth).
     """
 
     name: str
@@ -92,6 +106,10 @@ class StageSpec:
     @property
     def needs_input(self) -> bool:
         return any(f.name == INPUT_FIELD for f in fields(self.inputs))
+
+    @property
+    def reads_truth(self) -> bool:
+        return any(f.name == TRUTH_FIELD for f in fields(self.inputs))
 
 
 def _spec_from_module(name: str) -> StageSpec:
@@ -283,6 +301,10 @@ def _gather_inputs(
     if spec.needs_input:
         values[INPUT_FIELD] = job_input_path(job_dir)
         hashes["input"] = _input_hash(job_dir)
+    if spec.reads_truth:
+        truth = Path(job_dir) / TRUTH_DIR
+        values[TRUTH_FIELD] = truth if truth.is_dir() else None
+        hashes["truth"] = sha256_tree(truth) if truth.is_dir() else "absent"
     for key, path in _user_files(spec.name, config).items():
         # a file the settings only name by path: its contents are an input too, so that
         # replacing the file (same path) re-runs the stage
@@ -342,6 +364,9 @@ def run_stage(
     if resumed:
         ctx.log(f"resumed from step {resumed}")
     sink.stage_started(stage, resumed)
+    cuda = _cuda_in_use()
+    if cuda is not None:
+        cuda.reset_peak_memory_stats()
     try:
         spec.run(config, ctx, inputs)
     except tuple(LAYER_ERRORS) as exc:
@@ -352,6 +377,7 @@ def run_stage(
     manifest.update(
         {
             "seconds": round(seconds, 3),
+            **peak_memory(),
             "finished_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
             "artifacts": _artifact_hashes(stage_dir),
             "section": getattr(config, stage).model_dump(mode="json"),
@@ -361,6 +387,28 @@ def run_stage(
     ctx.clear_checkpoint()
     sink.stage_finished(stage, False, seconds)
     return stage_dir
+
+
+def _cuda_in_use() -> Any:
+    """``torch.cuda`` when this process has initialised CUDA, else None (the runner never
+    initialises CUDA itself: a forking worker's parent must not)."""
+    torch = sys.modules.get("torch")
+    if torch is None or not torch.cuda.is_available() or not torch.cuda.is_initialized():
+        return None
+    return torch.cuda
+
+
+def peak_memory() -> dict[str, float | None]:
+    """``peak_rss_mb`` (this process's peak resident set so far) and ``peak_cuda_mb`` (the
+    peak CUDA allocation since the last reset; None when CUDA is not in use), in MiB."""
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+    rss_mb = rss / (1 << 20) if sys.platform == "darwin" else rss / 1024
+    cuda = _cuda_in_use()
+    cuda_mb = None if cuda is None else cuda.max_memory_allocated() / (1 << 20)
+    return {
+        "peak_rss_mb": round(rss_mb, 1),
+        "peak_cuda_mb": None if cuda_mb is None else round(cuda_mb, 1),
+    }
 
 
 def run_pipeline(
@@ -373,7 +421,8 @@ def run_pipeline(
     should_stop: Callable[[], bool] | None = None,
 ) -> None:
     """Copy/link the input into <job_dir>/input/ (once), then run_stage for each stage in
-    order up to `until` (inclusive)."""
+    order up to `until` (inclusive); without `until`, the stages of ``DEFAULT_STAGES``
+    (every stage but the optional ``evaluate``)."""
     if not isinstance(config, PipelineConfig):
         raise TypeError(f"config must be a PipelineConfig, got {type(config).__name__}")
     if until is not None and until not in STAGES:
@@ -386,8 +435,8 @@ def run_pipeline(
         job_input_path(job_dir)  # must already be there
     save_config(config, job_dir)
     sink = sink if sink is not None else NullSink()
-    last = STAGES.index(until) if until is not None else len(STAGES) - 1  # type: ignore[arg-type]
-    for stage in STAGES[: last + 1]:
+    order = STAGES[: STAGES.index(until) + 1] if until is not None else DEFAULT_STAGES  # type: ignore[arg-type]
+    for stage in order:
         if until is None and stage not in STAGE_FUNCS:
             msg = f"stage {stage!r} is not available in this build; stopping before it"
             log.warning(msg)

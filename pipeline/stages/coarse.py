@@ -31,6 +31,8 @@ from pipeline.stages import coarse_gaussians
 from pipeline.stages.artifacts import CoarseResult, PreprocessResult, load_coarse, save_coarse
 from pipeline.stages.context import StageContext, StageInterrupted
 from pipeline.stages.errors import BadMeshFile, CoarseMeshFailed, GuidanceUnavailable
+from pipeline.stages.refine import resolve_device
+from pipeline.stages.sds import ViewsSds, load_sds
 from pipeline.structures import TriMesh
 
 log = logging.getLogger(__name__)
@@ -131,14 +133,12 @@ def run(
     """The coarse mesh; ``novel_view_loss`` (an SDS term) joins ``method=gaussians``'s
     training when given."""
     cfg = config.coarse
-    if cfg.method == "gaussians" and cfg.guidance != "none" and novel_view_loss is None:
-        raise GuidanceUnavailable(
-            f"coarse.guidance {cfg.guidance!r} is not available in this build; use 'none'"
-        )
     pre = inputs.preprocess
     cam = pre.camera
     rgb0 = pre.frames.rgb[0]
     mask0 = pre.frames.masks[0]
+    if cfg.method == "gaussians" and cfg.guidance != "none" and novel_view_loss is None:
+        novel_view_loss = _reference_sds(config, ctx, rgb0, cam)
     t0 = time.perf_counter()
     ctx.report(0, 1, {})
     match cfg.method:
@@ -203,3 +203,15 @@ def run(
 
 def load(stage_dir: Path) -> CoarseResult:
     return load_coarse(stage_dir)
+
+
+def _reference_sds(
+    config: PipelineConfig, ctx: StageContext, rgb0: np.ndarray, cam: OrbitCamera
+) -> coarse_gaussians.NovelViewLoss:
+    """The SDS hook of ``coarse.guidance``: the guidance model (GuidanceUnavailable when it
+    cannot be loaded), conditioned on the reference frame."""
+    term = load_sds(config, "coarse", resolve_device(config.device))
+    if term is None:  # guidance == "none" is handled by the caller
+        raise GuidanceUnavailable("coarse.guidance is 'none'")
+    ctx.log(term.describe())
+    return ViewsSds(term, term.condition(rgb0[None], cam))

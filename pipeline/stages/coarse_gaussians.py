@@ -36,11 +36,15 @@ decimated to ``target_faces`` (its vertices then moved to their closest points o
 undecimated surface) and oriented outwards. Vertex colours are the
 opacity-weighted colours of each vertex's 8 nearest Gaussians.
 
-**Novel-view hook.** ``train_gaussians(..., novel_view_loss=fn)`` renders ``gs_novel_views``
-random orbit views per step and adds ``fn(views, cameras, step, total)``: the SDS term of a
-guidance model (already weighted). It is called only when given; with ``guidance=none``
-only the reference view constrains the shape, so the unseen back is whatever the pruned
-Gaussians leave (a thin closed shell behind the visible surface).
+**Novel-view hook.** ``train_gaussians(..., novel_view_loss=fn)`` renders the views
+``fn.cameras(rng)`` picks each step and adds ``fn(views, cameras, step, total, generator=)``:
+the SDS term of a guidance model, already weighted. With ``guidance=zero123`` the stage
+builds it from the loaded model (``pipeline.stages.sds.ViewsSds``: ``sds_views`` random
+orbit views like the reference camera, conditioned on the reference frame, weight
+``w_sds``, timesteps annealed from ``sds_t_range`` to ``sds_t_range_end``). It is called
+only when given; with ``guidance=none`` only the reference view constrains the shape, so
+the unseen back is whatever the pruned Gaussians leave (a thin closed shell behind the
+visible surface).
 
 Checkpoints (every ``checkpoint_every`` steps and when asked to stop) hold the Gaussians
 (their count changes), the Adam state, the densification statistics and the RNG states.
@@ -64,7 +68,7 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from pipeline.config import CoarseConfig, PipelineConfig
-from pipeline.conventions.cameras import OrbitCamera, orbit_camera, sample_orbit_cameras
+from pipeline.conventions.cameras import OrbitCamera, orbit_camera
 from pipeline.conventions.rotations import quat_to_matrix
 from pipeline.geometry import remesh
 from pipeline.geometry.closest import closest_surface_point
@@ -101,8 +105,13 @@ POISSON_SCREEN = 20.0  # the points' own positions weigh more than Kazhdan's def
 
 
 class NovelViewLoss(Protocol):
-    """A loss on rendered novel views (an SDS term): ``(views, cameras, step, total) ->``
-    a scalar tensor to add to the step's loss, already weighted."""
+    """A loss on rendered novel views (an SDS term): ``cameras(rng)`` picks the step's
+    views (from the stage's numpy generator), and ``(views, cameras, step, total,
+    generator=...) ->`` a scalar tensor to add to the step's loss, already weighted; its
+    random draws (timesteps, noise) come from the stage's torch ``generator``, so a resumed
+    run draws what a straight one does."""
+
+    def cameras(self, rng: np.random.Generator) -> list[OrbitCamera]: ...
 
     def __call__(
         self,
@@ -110,6 +119,8 @@ class NovelViewLoss(Protocol):
         cameras: Sequence[OrbitCamera],
         step: int,
         total: int,
+        *,
+        generator: torch.Generator,
     ) -> Tensor: ...
 
 
@@ -397,10 +408,9 @@ def train_gaussians(
             terms["prior"] = prior.loss(out, back, radius)
             loss = loss + cfg.gs_w_prior * terms["prior"]
         if novel_view_loss is not None:
-            cams = sample_orbit_cameras(
-                cfg.gs_novel_views, np_rng, resolution=(camera.width, camera.height)
-            )
-            terms["novel"] = novel_view_loss(_render_views(g, cams, backend), cams, step, total)
+            cams = novel_view_loss.cameras(np_rng)
+            views = _render_views(g, cams, backend)
+            terms["novel"] = novel_view_loss(views, cams, step, total, generator=gen)
             loss = loss + terms["novel"]
         if step >= densify_until:
             if neighbours is None or (step - densify_until) % KNN_EVERY == 0:

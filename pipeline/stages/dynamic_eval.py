@@ -72,6 +72,7 @@ from pipeline.geometry.closest import (
     closest_point_on_triangles as closest_point_on_triangles,  # re-export
 )
 from pipeline.losses.image import mask_iou
+from pipeline.losses.metrics import MetricError, sample_with_normals
 from pipeline.render import Backend, render
 from pipeline.stages.artifacts import CropRecord
 from pipeline.stages.errors import PipelineError
@@ -146,19 +147,12 @@ def _rotation_onto_z(d: np.ndarray) -> np.ndarray:
 
 
 def sample_surface(verts: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
-    """``n`` points uniformly by area on the triangle mesh (seeded), float64 [n, 3]."""
-    v = np.asarray(verts, np.float64)
-    f = np.asarray(faces, np.int64)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    if not area.sum() > 0:
-        raise EvaluationError("the mesh has no area to sample")
-    rng = np.random.default_rng(seed)
-    fi = rng.choice(len(f), size=n, p=area / area.sum())
-    r1, r2 = rng.random(n), rng.random(n)
-    flip = r1 + r2 > 1
-    r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
-    return a[fi] + r1[:, None] * (b[fi] - a[fi]) + r2[:, None] * (c[fi] - a[fi])
+    """``n`` points uniformly by area on the triangle mesh (seeded), float64 [n, 3]
+    (``pipeline.losses.metrics.sample_with_normals``'s points)."""
+    try:
+        return sample_with_normals(verts, faces, n, seed)[0]
+    except MetricError as exc:
+        raise EvaluationError(str(exc)) from exc
 
 
 def chamfer(

@@ -1,4 +1,4 @@
-"""The SDS term of the refine and dynamic stages (paper §3.2–3.3; docs/guidance.md §4).
+"""The SDS term of the coarse, refine and dynamic stages (paper §3.2–3.3; docs/guidance.md §4).
 
 :func:`load_sds` gives ``None`` for ``guidance = none`` (the stage then runs exactly as
 without this module: no model, no extra random draws) or an :class:`SdsTerm` holding the
@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from pipeline.config import DynamicConfig, PipelineConfig, RefineConfig
+from pipeline.config import CoarseConfig, DynamicConfig, PipelineConfig, RefineConfig
 from pipeline.conventions.cameras import OrbitCamera, sample_orbit_cameras
 from pipeline.guidance import Condition, GuidanceError, SdsOutput, load_guidance, timestep_range
 from pipeline.render import render
@@ -34,7 +34,10 @@ class SdsTerm:
     """A loaded guidance model and one stage's SDS settings."""
 
     def __init__(
-        self, guidance: Any, section: RefineConfig | DynamicConfig, config: PipelineConfig
+        self,
+        guidance: Any,
+        section: CoarseConfig | RefineConfig | DynamicConfig,
+        config: PipelineConfig,
     ) -> None:
         self.guidance = guidance
         self.section = section
@@ -96,7 +99,6 @@ class SdsTerm:
     ) -> Tensor:
         """The SDS loss of random views of each of ``scenes`` (scene k against ``cond``
         row k; one row is shared by all)."""
-        s = self.section
         cams: list[OrbitCamera] = []
         renders: list[Tensor] = []
         rows: list[int] = []
@@ -105,16 +107,55 @@ class SdsTerm:
                 renders.append(render(g, cam, WHITE, backend=backend).rgb)  # type: ignore[arg-type]
                 cams.append(cam)
                 rows.append(k if cond.n > 1 else 0)
+        return self.loss_of_views(torch.stack(renders), cond.rows(rows), cams, step=step,
+                                  total=total, generator=generator)  # fmt: skip
+
+    def loss_of_views(
+        self,
+        rgb: Tensor,
+        cond: Condition,
+        cams: Sequence[OrbitCamera],
+        *,
+        step: int,
+        total: int,
+        generator: torch.Generator,
+    ) -> Tensor:
+        """The SDS loss of rendered views ``rgb`` [N, H, W, 3] seen from ``cams``, view k
+        conditioned on row k of ``cond``; the timestep range of ``step`` of ``total``."""
+        s = self.section
         t_range = timestep_range(step, total, s.sds_t_range, s.sds_t_range_end, s.sds_anneal)
         self.last = self.guidance.sds(
-            torch.stack(renders),
-            cond.rows(rows),
-            cams,
-            guidance_scale=s.guidance_scale,
-            t_range=t_range,
-            generator=generator,
+            rgb, cond, cams, guidance_scale=s.guidance_scale, t_range=t_range, generator=generator
         )
         return self.last.loss
+
+
+class ViewsSds:
+    """An :class:`SdsTerm` as the coarse stage's novel-view hook
+    (``coarse_gaussians.NovelViewLoss``): the stage renders the views this picks, and gets
+    back ``w_sds`` x their SDS loss against the reference frame's condition."""
+
+    def __init__(self, term: SdsTerm, cond: Condition) -> None:
+        self.term = term
+        self.cond = cond
+
+    def cameras(self, rng: np.random.Generator) -> list[OrbitCamera]:
+        return self.term.cameras(rng)
+
+    def __call__(
+        self,
+        views: Sequence[Any],
+        cameras: Sequence[OrbitCamera],
+        step: int,
+        total: int,
+        *,
+        generator: torch.Generator,
+    ) -> Tensor:
+        rgb = torch.stack([v.rgb for v in views])
+        rows = self.cond.rows([0] * len(views))
+        loss = self.term.loss_of_views(rgb, rows, cameras, step=step, total=total,
+                                       generator=generator)  # fmt: skip
+        return self.term.section.w_sds * loss
 
 
 def load_sds(config: PipelineConfig, stage: str, device: torch.device) -> SdsTerm | None:

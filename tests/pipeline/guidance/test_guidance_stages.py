@@ -188,3 +188,71 @@ def test_a_stage_without_a_model_folder_fails_clearly(job, tmp_path):
     cfg = cfg.with_overrides({"guidance.model_path": str(tmp_path / "absent")})
     with pytest.raises(GuidanceUnavailable, match="does not exist"):
         run_stage(j, "refine", cfg)
+
+
+COARSE_GS = [
+    "coarse.method=gaussians",
+    "coarse.gs_steps=4",
+    "coarse.gs_init=64",
+    "coarse.gs_max=128",
+    "coarse.gs_densify_every=2",
+    "coarse.gs_prune_opacity=0.05",
+    "coarse.poisson_grid=16",
+    "coarse.sds_views=2",
+    "coarse.guidance=zero123",
+]
+
+
+def test_coarse_gaussians_run_with_zero123(job, model, tmp_path):
+    """The paper's static stage: SDS on the free Gaussians, conditioned on the reference
+    frame; a run stopped midway resumes to the straight run's mesh (the SDS draws come
+    from the checkpointed generators)."""
+    cfg = _cfg(model, *COARSE_GS, "checkpoint_every=1")
+    straight = _copy(job, tmp_path / "a", ("input", "input.json", "config.json", "preprocess"))
+    run_stage(straight, "coarse", cfg)
+    from pipeline.stages import coarse
+
+    m = coarse.load(straight / "coarse").metrics["info"]["gaussians"]
+    assert m["novel_view_loss"] and m["steps"] == 4
+    assert math.isfinite(m["final_losses"]["novel"]) and m["final_losses"]["novel"] > 0
+    resumed = _copy(job, tmp_path / "b", ("input", "input.json", "config.json", "preprocess"))
+    calls = {"n": 0}
+
+    def stop():
+        calls["n"] += 1
+        return calls["n"] > 2
+
+    with pytest.raises(StageInterrupted):
+        run_stage(resumed, "coarse", cfg, should_stop=stop)
+    run_stage(resumed, "coarse", cfg)
+    a, b = coarse.load(straight / "coarse"), coarse.load(resumed / "coarse")
+    assert b.metrics["info"]["gaussians"]["resumed_from_step"] == 2
+    torch.testing.assert_close(a.mesh.verts, b.mesh.verts, atol=1e-5, rtol=0)
+
+
+def test_coarse_sds_gradient_reaches_the_gaussians(job, model):
+    from pipeline.stages import coarse_gaussians
+    from pipeline.stages.sds import ViewsSds
+    from pipeline.structures import Gaussians
+
+    cfg = _cfg(model, *COARSE_GS)
+    pre = load_preprocess(job / "preprocess")
+    term = load_sds(cfg, "coarse", torch.device("cpu"))
+    hook = ViewsSds(term, term.condition(pre.frames.rgb[:1], pre.camera))
+    gen = torch.Generator().manual_seed(0)
+    params = {
+        k: v.requires_grad_(True)
+        for k, v in coarse_gaussians.init_params(64, 0.5, gen).items()
+    }
+    g = coarse_gaussians._activate(params)
+    assert isinstance(g, Gaussians)
+    cams = hook.cameras(np.random.default_rng(0))
+    assert len(cams) == 2 and cams[0].distance == pre.camera.distance
+    views = coarse_gaussians._render_views(g, cams, "auto")
+    loss = hook(views, cams, 0, 4, generator=gen)
+    loss.backward()
+    assert torch.isfinite(loss) and term.last is not None
+    # the hook is w_sds x the term's SDS loss
+    torch.testing.assert_close(loss, cfg.coarse.w_sds * term.last.loss, rtol=1e-6, atol=0)
+    for k in ("means", "color_logit", "log_scales"):
+        assert torch.isfinite(params[k].grad).all() and params[k].grad.abs().sum() > 0

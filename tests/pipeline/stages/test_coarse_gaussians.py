@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from pipeline.config import preset
-from pipeline.conventions.cameras import reference_camera
+from pipeline.conventions.cameras import reference_camera, sample_orbit_cameras
 from pipeline.geometry import remesh
 from pipeline.geometry.poisson import PoissonError, poisson_surface
 from pipeline.runner import CollectingSink, StageInterrupted, run_pipeline
@@ -171,16 +171,18 @@ def test_gaussians_route_end_to_end_is_watertight(done_job):
 
 def test_novel_view_hook_is_called_with_rendered_views(done_job, tmp_path):
     job, _ = done_job
-    cfg = preset().with_overrides(
-        [*FEW, "coarse.gs_steps=3", "coarse.gs_novel_views=2", "coarse.gs_prune_opacity=0.05"]
-    )
+    cfg = preset().with_overrides([*FEW, "coarse.gs_steps=3", "coarse.gs_prune_opacity=0.05"])
     pre = preprocess.load(job / "preprocess")
     calls = []
 
-    def sds(views, cameras, step, total):
-        calls.append((len(views), len(cameras), step, total))
-        assert views[0].rgb.requires_grad
-        return 1e-3 * views[0].alpha.mean()
+    class Hook:
+        def cameras(self, rng):
+            return sample_orbit_cameras(2, rng, resolution=(pre.camera.width, pre.camera.height))
+
+        def __call__(self, views, cameras, step, total, *, generator):
+            calls.append((len(views), len(cameras), step, total))
+            assert views[0].rgb.requires_grad and isinstance(generator, torch.Generator)
+            return 1e-3 * views[0].alpha.mean()
 
     ctx = StageContext("coarse", tmp_path / "coarse")
     cam, rgb, mask = pre.camera, pre.frames.rgb[0], pre.frames.masks[0]
@@ -189,13 +191,13 @@ def test_novel_view_hook_is_called_with_rendered_views(done_job, tmp_path):
     assert calls == [] and not out.metrics["novel_view_loss"]  # not given: never called
     ctx = StageContext("coarse", tmp_path / "coarse2")
     out = coarse_gaussians.train_gaussians(
-        cfg.coarse, ctx, cam, rgb, mask, novel_view_loss=sds, **kw
+        cfg.coarse, ctx, cam, rgb, mask, novel_view_loss=Hook(), **kw
     )
     assert calls == [(2, 2, 0, 3), (2, 2, 1, 3), (2, 2, 2, 3)]
     assert out.metrics["novel_view_loss"] and "novel" in out.metrics["final_losses"]
-    # without a loss function, guidance=zero123 is not available in this build
+    # guidance=zero123 without a model folder: one clear error naming the setting
     bad = preset().with_overrides([*FEW, "coarse.guidance=zero123"])
-    with pytest.raises(GuidanceUnavailable, match="not available"):
+    with pytest.raises(GuidanceUnavailable, match="guidance.model_path is not set"):
         coarse.run(bad, ctx, coarse.Inputs(pre))
 
 

@@ -29,6 +29,25 @@ def model_queue_name(base: str, model: str) -> str:
     return f"{queue_name(base, 'gpu')}-{model}"
 
 
+BATCH_SUFFIX = "-batch"
+
+
+def batch_queue_name(queue: str) -> str:
+    """The twin of a stage queue that batch items' stages go to (``<queue>-batch``):
+    workers listen to every normal queue before any batch queue, so a single job waits
+    for at most the stage running when it came, never for a batch."""
+    return f"{queue}{BATCH_SUFFIX}"
+
+
+AGGREGATE_TASK = "worker.batches.aggregate"
+AGGREGATE_TIMEOUT_S = 1800
+
+
+def aggregate_rq_id(batch_id: str, attempt: int) -> str:
+    """The RQ id of a batch's ``attempt``-th aggregate run (``job_id_of`` gives None)."""
+    return f"{PREFIX}batch-{batch_id}-a{attempt}"
+
+
 def rq_job_id(job_id: str, generation: int, stage: str) -> str:
     return f"{PREFIX}-{job_id}-g{generation}-{stage}"
 

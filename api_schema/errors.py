@@ -30,6 +30,8 @@ class ErrorCode(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
     invalid_artifact_name = "invalid_artifact_name"
     method_not_allowed = "method_not_allowed"
     output_not_found = "output_not_found"
+    batch_not_found = "batch_not_found"
+    report_not_found = "report_not_found"
     artifact_expired = "artifact_expired"
     invalid_signature = "invalid_signature"
     signature_expired = "signature_expired"
@@ -46,10 +48,14 @@ class ErrorCode(str, Enum):  # noqa: UP042 - str mixin, as RQ and FastAPI do
     prompt_outside_frame = "prompt_outside_frame"
     webhook_not_allowed = "webhook_not_allowed"
     guidance_unavailable = "guidance_unavailable"
+    invalid_dataset = "invalid_dataset"
+    batch_too_large = "batch_too_large"
     # state conflicts and limits
     job_not_cancelable = "job_not_cancelable"
     job_not_retryable = "job_not_retryable"
     job_active = "job_active"
+    batch_active = "batch_active"
+    part_of_batch = "part_of_batch"
     idempotency_in_progress = "idempotency_in_progress"
     idempotency_conflict = "idempotency_conflict"
     too_many_jobs = "too_many_jobs"
@@ -75,6 +81,8 @@ ERROR_STATUS: dict[ErrorCode, int] = {
     ErrorCode.job_not_found: 404,
     ErrorCode.artifact_not_found: 404,
     ErrorCode.output_not_found: 404,
+    ErrorCode.batch_not_found: 404,
+    ErrorCode.report_not_found: 404,
     ErrorCode.artifact_expired: 410,
     ErrorCode.invalid_signature: 403,
     ErrorCode.signature_expired: 403,
@@ -82,12 +90,15 @@ ERROR_STATUS: dict[ErrorCode, int] = {
     ErrorCode.job_not_cancelable: 409,
     ErrorCode.job_not_retryable: 409,
     ErrorCode.job_active: 409,
+    ErrorCode.batch_active: 409,
+    ErrorCode.part_of_batch: 409,
     ErrorCode.idempotency_in_progress: 409,
     ErrorCode.idempotency_conflict: 409,
     ErrorCode.upload_too_large: 413,
     ErrorCode.archive_too_large: 413,
     ErrorCode.archive_too_many_members: 413,
     ErrorCode.disk_quota_exceeded: 413,
+    ErrorCode.batch_too_large: 413,
     ErrorCode.unsupported_media_type: 415,
     ErrorCode.not_a_video: 415,
     ErrorCode.range_not_satisfiable: 416,
@@ -101,6 +112,7 @@ ERROR_STATUS: dict[ErrorCode, int] = {
     ErrorCode.prompt_outside_frame: 422,
     ErrorCode.webhook_not_allowed: 422,
     ErrorCode.guidance_unavailable: 422,
+    ErrorCode.invalid_dataset: 422,
     ErrorCode.too_many_jobs: 429,
     ErrorCode.too_many_auth_failures: 429,
     ErrorCode.internal_error: 500,

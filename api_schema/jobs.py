@@ -15,10 +15,20 @@ from enum import Enum
 from pathlib import PurePath
 from typing import Annotated, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictFloat,
+    StrictInt,
+    StrictStr,
+    field_validator,
+    model_validator,
+)
 
 from api_schema.errors import ErrorBody
-from api_schema.settings import config_option
+from api_schema.settings import SettingError, check_setting, config_option, pipeline_settings
 
 WebhookEvent = Literal["start", "stage", "completed"]
 WEBHOOK_EVENTS: tuple[WebhookEvent, ...] = get_args(WebhookEvent)
@@ -27,7 +37,10 @@ GuidanceMethod = Literal["none", "zero123"]
 # Job options take JSON numbers for integers (no "64", true or 8.0): strict, field by field,
 # so a stored record's lists still load as the box's tuple.
 Coord = Annotated[StrictInt, Field(ge=0, le=65_536)]
-StageName = Literal["preprocess", "coarse", "refine", "tracks", "dynamic", "export"]
+StageName = Literal["preprocess", "coarse", "refine", "tracks", "dynamic", "export", "evaluate"]
+# one value of ``JobOptions.settings``
+SettingValue = StrictBool | StrictInt | StrictFloat | StrictStr | None
+MAX_SETTINGS = 64
 # the service's copy of pipeline.config.StageName (the service never imports the pipeline;
 # tests/api_schema checks the two agree)
 STAGE_NAMES: tuple[StageName, ...] = get_args(StageName)
@@ -104,6 +117,12 @@ class JobOptions(BaseModel):
         description="a local matting model the operator registered by name "
         "(DM4D_MATTING_MODELS on the server)",
     )
+    coarse_guidance: GuidanceMethod | None = config_option(
+        "coarse.guidance",
+        description="zero123: SDS guidance in the coarse stage on the paper's route "
+        "(settings coarse.method=gaussians; the mesh route ignores it); needs a model the "
+        "operator registered (DM4D_MODELS; see guidance_model)",
+    )
     refine_guidance: GuidanceMethod | None = config_option(
         "refine.guidance",
         description="zero123: SDS guidance from a novel-view diffusion model in the refine "
@@ -140,21 +159,62 @@ class JobOptions(BaseModel):
         "finished), 'completed' (a terminal state); default all three",
     )
 
+    settings: dict[str, SettingValue] | None = Field(
+        default=None,
+        max_length=MAX_SETTINGS,
+        description="any other pipeline setting by its dotted key (api_schema/"
+        'pipeline_settings.json), e.g. {"dynamic.skinning": "lbs"}: a scalar of the '
+        "setting's type within its bounds; local paths (*_path), device and *.backend are "
+        "refused, and a setting with its own option must be given by that option",
+    )
+
     @model_validator(mode="before")
     @classmethod
     def _dotted_keys(cls, data: object) -> object:
         """The pipeline's dotted keys (``refine.steps``, what ``dm4d run --set`` takes) are
-        accepted beside the field names (``refine_steps``)."""
+        accepted beside the field names (``refine_steps``); a pipeline setting without an
+        option of its own (``dynamic.skinning``) goes to ``settings``."""
         if not isinstance(data, dict):
             return data
         by_key = {key: name for name, key in cls.config_keys().items()}
         out: dict[str, object] = {}
+        extra: dict[str, object] = {}
         for k, v in data.items():
+            if isinstance(k, str) and k not in by_key and k not in cls.model_fields:
+                if k in pipeline_settings():
+                    extra[k] = v
+                    continue
             name = by_key.get(k, k) if isinstance(k, str) else k
             if name in out:
                 raise ValueError(f"option {name!r} is given twice (as {k!r} too)")
             out[name] = v
+        if extra:
+            given = out.get("settings")
+            if given is not None and not isinstance(given, dict):
+                return out  # the field's own type error
+            merged = dict(given or {})
+            for k, v in extra.items():
+                if k in merged:
+                    raise ValueError(f"setting {k!r} is given twice (in settings too)")
+                merged[k] = v
+            out["settings"] = merged
         return out
+
+    @field_validator("settings")
+    @classmethod
+    def _check_settings(cls, v: dict[str, SettingValue] | None) -> dict[str, SettingValue] | None:
+        if not v:
+            return v or None
+        own = {key: name for name, key in cls.config_keys().items()}
+        for key, value in v.items():
+            field = own.get(key) or (key if key in cls.model_fields else None)
+            if field is not None:
+                raise ValueError(f"setting {key!r} has its own option: use {field!r}")
+            try:
+                check_setting(key, value)
+            except SettingError as exc:
+                raise ValueError(str(exc)) from None
+        return dict(sorted(v.items()))
 
     @classmethod
     def config_keys(cls) -> dict[str, str]:
@@ -201,9 +261,12 @@ class JobOptions(BaseModel):
         return v
 
 
-# stage -> the JobOptions field that turns its guidance on (coarse.guidance is not offered:
-# the coarse stage does not take a guidance model yet)
-GUIDED_STAGES: dict[StageName, str] = {"refine": "refine_guidance", "dynamic": "dynamic_guidance"}
+# stage -> the JobOptions field that turns its guidance on
+GUIDED_STAGES: dict[StageName, str] = {
+    "coarse": "coarse_guidance",
+    "refine": "refine_guidance",
+    "dynamic": "dynamic_guidance",
+}
 
 
 def option_names() -> list[str]:
@@ -413,6 +476,9 @@ class JobPublic(BaseModel):
     options: JobOptions
     input: InputInfo
     batch: str | None = None
+    batch_id: str | None = Field(
+        default=None, description="the batch (POST /v1/batches) this job is an item of"
+    )
     name: str | None = None
     created_at: datetime
     updated_at: datetime

@@ -72,3 +72,86 @@ def config_option(
         max_length=max_length,
         **bounds,
     )
+
+
+class SettingError(ValueError):
+    """A setting key or value a job may not use; the message says why and what to use."""
+
+
+# set by the worker or the operator, never by a job: local files, the device, the renderer
+def _refused(key: str) -> str | None:
+    if key.endswith("_path"):
+        return "a local file or folder is chosen by the operator, never by a job"
+    if key == "device" or key.endswith(".device"):
+        return "the device is the worker's choice"
+    if key.endswith(".backend"):
+        return "the renderer backend is the worker's choice"
+    return None
+
+
+def resolve_setting_key(name: str) -> str:
+    """The pipeline setting ``name`` means: a dotted key as is, a bare field name
+    (``skinning``) when exactly one section has it (``dynamic.skinning``). SettingError
+    for an unknown name (with the closest keys) or an ambiguous one (with the candidates)."""
+    import difflib
+
+    keys = pipeline_settings()
+    if name in keys:
+        return name
+    if "." not in name:
+        found = sorted(k for k in keys if k.rsplit(".", 1)[-1] == name)
+        if len(found) == 1:
+            return found[0]
+        if found:
+            raise SettingError(
+                f"setting {name!r} is ambiguous: it is {', '.join(found)}; give the dotted key"
+            )
+    close = difflib.get_close_matches(name, list(keys), n=3, cutoff=0.6)
+    hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+    raise SettingError(f"unknown pipeline setting {name!r}{hint}")
+
+
+Scalar = bool | int | float | str | None
+
+
+def check_setting(key: str, value: Scalar) -> Scalar:
+    """``value`` checked against the settings schema of ``key`` (which must exist and be
+    one a job may set): type (integers are JSON integers, never ``true`` or ``8.0``),
+    enum, bounds. Returns the value; SettingError says what is wrong."""
+    if key not in pipeline_settings():
+        resolve_setting_key(key)  # raises with the closest keys
+    why = _refused(key)
+    if why is not None:
+        raise SettingError(f"setting {key!r} cannot be set by a job: {why}")
+    schema = pipeline_settings()[key]
+    nullable = any(b.get("type") == "null" for b in schema.get("anyOf", []))
+    s = _value_schema(schema)
+    if value is None:
+        if nullable:
+            return None
+        raise SettingError(f"setting {key!r} cannot be null")
+    kind = s.get("type")
+    ok = {
+        "integer": isinstance(value, int) and not isinstance(value, bool),
+        "number": isinstance(value, int | float) and not isinstance(value, bool),
+        "boolean": isinstance(value, bool),
+        "string": isinstance(value, str),
+    }.get(str(kind))
+    if ok is None:
+        raise SettingError(f"setting {key!r} is a {kind or 'compound value'}: only scalars here")
+    if not ok:
+        raise SettingError(f"setting {key!r} must be a JSON {kind}, got {value!r}")
+    if "enum" in s and value not in s["enum"]:
+        raise SettingError(f"setting {key!r} must be one of {s['enum']}, got {value!r}")
+    if kind in ("integer", "number"):
+        num = float(value)
+        if not math.isfinite(num):
+            raise SettingError(f"setting {key!r} must be finite, got {value!r}")
+        lo, hi = setting_bounds(key)
+        lo_ex = "exclusiveMinimum" in s and s["exclusiveMinimum"] >= s.get("minimum", -math.inf)
+        hi_ex = "exclusiveMaximum" in s and s["exclusiveMaximum"] <= s.get("maximum", math.inf)
+        if num < lo or (lo_ex and num == lo) or num > hi or (hi_ex and num == hi):
+            left = f"({lo}" if lo_ex else f"[{lo}"
+            right = f"{hi})" if hi_ex else f"{hi}]"
+            raise SettingError(f"setting {key!r} must lie in {left}, {right}, got {value!r}")
+    return value

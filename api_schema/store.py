@@ -30,6 +30,19 @@ Keys (``p`` = prefix, default ``dm4d``)::
     p:authfail:<address>    string  failed authentications of one client address in the
                                     current window (INCR, EXPIRE on the first)
 
+Batches (``api_schema.batches``; a batch's items are ordinary jobs whose record names it
+in ``batch_id`` and ``batch_item``)::
+
+    p:batch:<id>            hash    the batch record (fields of ``BatchRecord``)
+    p:batch:<id>:jobs       zset    its item job ids (score 0, lexical = time order)
+    p:batch:<id>:active     set     its items not yet terminal (kept by TRANSITION_LUA)
+    p:batch:<id>:events     stream  batch events (``item`` state changes, written by
+                                    TRANSITION_LUA; ``batch_status``)
+    p:batch:<id>:aggregate  string  the RQ id of its aggregate run (SET NX: enqueued once)
+    p:owner:<owner>:batches zset    all batch ids of an owner (score 0, lexical = time order)
+    p:batches:open          set     batches without a report yet (the maintenance loop
+                                    re-enqueues a lost aggregate)
+
 A terminal transition records its event id in ``terminal_event_id``; event readers close
 after delivering that event (a retried job clears it and carries on in the same stream).
 """
@@ -139,9 +152,31 @@ class Keys:
     def url_key(self) -> str:
         return f"{self.prefix}:urlkey"
 
-    def transition_keys(self, job_id: str, owner: str) -> list[str]:
-        """KEYS of ``TRANSITION_LUA`` in order."""
-        return [
+    def batch(self, batch_id: str) -> str:
+        return f"{self.prefix}:batch:{batch_id}"
+
+    def batch_jobs(self, batch_id: str) -> str:
+        return f"{self.prefix}:batch:{batch_id}:jobs"
+
+    def batch_active(self, batch_id: str) -> str:
+        return f"{self.prefix}:batch:{batch_id}:active"
+
+    def batch_events(self, batch_id: str) -> str:
+        return f"{self.prefix}:batch:{batch_id}:events"
+
+    def batch_aggregate(self, batch_id: str) -> str:
+        return f"{self.prefix}:batch:{batch_id}:aggregate"
+
+    def owner_batches(self, owner: str) -> str:
+        return f"{self.prefix}:owner:{owner}:batches"
+
+    def open_batches(self) -> str:
+        return f"{self.prefix}:batches:open"
+
+    def transition_keys(self, job_id: str, owner: str, batch_id: str | None = None) -> list[str]:
+        """KEYS of ``TRANSITION_LUA`` in order (a batch item's also its batch's active set
+        and event stream)."""
+        keys = [
             self.job(job_id),
             self.events(job_id),
             self.stats(),
@@ -149,6 +184,9 @@ class Keys:
             self.active(),
             self.finished(),
         ]
+        if batch_id:
+            keys += [self.batch_active(batch_id), self.batch_events(batch_id)]
+        return keys
 
 
 class JobRecord(BaseModel):
@@ -194,6 +232,8 @@ class JobRecord(BaseModel):
     stage_seconds: dict[str, float] = Field(
         default_factory=dict, description="from the 'seconds:<stage>' fields the worker sets"
     )
+    batch_id: str | None = Field(default=None, description="the batch it is an item of")
+    batch_item: str | None = Field(default=None, description="its item's name in the batch")
 
     @property
     def batch(self) -> str | None:
@@ -296,7 +336,9 @@ def is_stream_id(value: str) -> bool:
 
 # Conditional state change + field update + event, atomically.
 # KEYS: job hash, events stream, stats hash, owner active set, global active set,
-#       finished zset (terminal jobs by end time, for the retention sweep).
+#       finished zset (terminal jobs by end time, for the retention sweep); for a batch
+#       item also its batch's active set and event stream (an ``item`` event per state
+#       change: ``api_schema.batches.BatchItemEvent``).
 # ARGV: new state ('' = keep), allowed current states ('*' = any non-terminal,
 #       'any' = no check, else comma list), event type ('' = none), event data,
 #       stream maxlen, then field/value pairs to HSET.
@@ -336,10 +378,23 @@ if new ~= '' and new ~= cur then
       local t = redis.call('TIME')
       redis.call('ZADD', KEYS[6], tonumber(t[1]) + tonumber(t[2]) / 1e6, id)
     end
+    if KEYS[7] then redis.call('SREM', KEYS[7], id) end
   else
     redis.call('SADD', KEYS[4], id)
     redis.call('SADD', KEYS[5], id)
     if KEYS[6] then redis.call('ZREM', KEYS[6], id) end
+    if KEYS[7] then redis.call('SADD', KEYS[7], id) end
+  end
+  if KEYS[8] then
+    local f = redis.call('HMGET', KEYS[1], 'batch_id', 'batch_item', 'stage', 'progress', 'error')
+    local t = redis.call('TIME')
+    local ev = {type = 'item', batch_id = f[1], job_id = id, item = f[2] or '', state = new,
+                time = tonumber(t[1]) + tonumber(t[2]) / 1e6,
+                progress = tonumber(f[4]) or 0}
+    if f[3] and f[3] ~= '' then ev.stage = f[3] end
+    if f[5] and f[5] ~= '' then ev.error = cjson.decode(f[5]) end
+    redis.call('XADD', KEYS[8], 'MAXLEN', '~', ARGV[5], '*', 'type', 'item',
+               'data', cjson.encode(ev))
   end
 end
 local eid = ''

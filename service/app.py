@@ -26,7 +26,15 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api_schema.errors import ErrorCode
 from api_schema.store import Keys
-from service import artifacts_api, events_api, jobs_api, ops_api, outputs_api, webhooks_api
+from service import (
+    artifacts_api,
+    batches_api,
+    events_api,
+    jobs_api,
+    ops_api,
+    outputs_api,
+    webhooks_api,
+)
 from service.auth import KeyRing
 from service.disk import private_dir
 from service.errors import ApiError, error_response, install_error_handlers
@@ -188,6 +196,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     app.include_router(outputs_api.router)
     app.include_router(webhooks_api.router)
     app.include_router(events_api.router)
+    app.include_router(batches_api.router)
     app.include_router(ops_api.router)
     if settings.dashboard and DASHBOARD_DIR.is_dir():
         app.mount("/dashboard/static", StaticFiles(directory=DASHBOARD_DIR), name="dashboard")

@@ -410,8 +410,9 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
 
 def job_options(items: list[str]) -> dict[str, Any]:
     """``--set`` items as the options the server takes, checked here first: an unknown key
-    gets a "did you mean", a pipeline setting the service does not take says so, and a
-    bad value the option's own message (``ValueError``, one line)."""
+    gets a "did you mean", a pipeline setting goes to ``settings`` by its dotted key (one a
+    job may not set, e.g. a ``*_path``, says why), and a bad value the option's own message
+    (``ValueError``, one line)."""
     from pydantic import ValidationError
 
     from api_schema import JobOptions
@@ -423,13 +424,8 @@ def job_options(items: list[str]) -> dict[str, Any]:
         options["webhook_events"] = [e.strip() for e in options["webhook_events"].split(",")]
     known = set(option_names())
     for key in options:
-        if key in known:
+        if key in known or key in pipeline_settings():
             continue
-        if key in pipeline_settings():
-            raise ValueError(
-                f"{key!r} is a pipeline setting the service does not take (only `dm4d run "
-                "--set` does); see `dm4d submit --help` for the keys it takes"
-            )
         hint = suggest_option(key)
         raise ValueError(f"unknown option {key!r}" + (f"; did you mean {hint!r}?" if hint else ""))
     try:

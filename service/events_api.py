@@ -11,8 +11,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import AsyncIterator
-from typing import Annotated
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Annotated, Protocol
 
 from fastapi import APIRouter, Depends, Header, Query, WebSocket
 from fastapi.responses import StreamingResponse
@@ -53,6 +53,98 @@ WS_BAD_REQUEST = 4400
 WS_UNAUTHORIZED = 4401
 WS_NOT_FOUND = 4404
 WS_TOO_MANY_AUTH_FAILURES = 4429
+BAD_AFTER = f"after must be a stream id like 1700000000000-0 (parts at most {STREAM_ID_PART_MAX})"
+
+
+class StreamEvent(Protocol):
+    """What a live stream sends: a job's or a batch's event."""
+
+    @property
+    def id(self) -> str: ...
+
+    @property
+    def type(self) -> str: ...
+
+    def model_dump_json(self) -> str: ...
+
+
+async def ws_open(
+    ws: WebSocket, after: str, owned: Callable[[str], Awaitable[bool]], what: str
+) -> bool:
+    """Accept the socket and check the key, the owner (``owned(owner)``: the ``what`` is
+    theirs) and ``after``; False after closing it with 4401/4429, 4404 or 4400."""
+    await ws.accept()
+    owner = websocket_owner(ws)
+    if owner is None:
+        err = await auth_failure(ws)
+        limited = err.code is ErrorCode.too_many_auth_failures
+        await ws.close(WS_TOO_MANY_AUTH_FAILURES if limited else WS_UNAUTHORIZED, err.message)
+        return False
+    if not await owned(owner):
+        await ws.close(WS_NOT_FOUND, f"{what} not found")
+        return False
+    if not is_stream_id(after):
+        await ws.close(WS_BAD_REQUEST, BAD_AFTER)
+        return False
+    return True
+
+
+async def ws_send(
+    ws: WebSocket, st: AppState, events: AsyncIterator[StreamEvent | None], done: str
+) -> None:
+    """Send each event as a JSON message until ``events`` ends (then close 1000 with
+    ``done``) or the client goes."""
+
+    async def pump() -> None:
+        async for ev in events:
+            if ev is not None:
+                await ws.send_text(ev.model_dump_json())
+        await ws.close(1000, done)
+
+    async def watch() -> None:
+        while True:
+            msg = await ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                return
+
+    st.metrics.event_clients += 1
+    tasks = [asyncio.create_task(pump()), asyncio.create_task(watch())]
+    try:
+        finished, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        for t in pending:
+            t.cancel()
+        for t in pending:
+            with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
+                await t
+        for t in finished:
+            exc = t.exception()
+            if exc is not None and not isinstance(exc, WebSocketDisconnect | RuntimeError):
+                log.warning("event websocket (%s) ended with %r", done, exc)
+    finally:
+        st.metrics.event_clients -= 1
+
+
+def sse_response(st: AppState, events: AsyncIterator[StreamEvent | None]) -> StreamingResponse:
+    """``events`` as Server-Sent Events (``id``, ``event``, ``data``; a comment on idle
+    ticks)."""
+
+    async def body() -> AsyncIterator[str]:
+        st.metrics.event_clients += 1
+        try:
+            yield "retry: 2000\n\n"
+            async for ev in events:
+                if ev is None:
+                    yield ": keep-alive\n\n"
+                else:
+                    yield f"id: {ev.id}\nevent: {ev.type}\ndata: {ev.model_dump_json()}\n\n"
+        finally:
+            st.metrics.event_clients -= 1
+
+    return StreamingResponse(
+        body(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )
 
 
 async def follow(st: AppState, job_id: str, after: str) -> AsyncIterator[Event | None]:
@@ -100,52 +192,13 @@ async def events_ws(ws: WebSocket, job_id: str, after: str = "0-0") -> None:
     4401 (bad key), 4429 (too many failed authentications from this address), 4404
     (unknown job) or 4400 (bad ``after``) on errors."""
     st: AppState = ws.app.state.dm4d
-    await ws.accept()
-    owner = websocket_owner(ws)
-    if owner is None:
-        err = await auth_failure(ws)
-        limited = err.code is ErrorCode.too_many_auth_failures
-        await ws.close(WS_TOO_MANY_AUTH_FAILURES if limited else WS_UNAUTHORIZED, err.message)
-        return
-    try:
-        await _owned(st, job_id, owner)
-    except ApiError:
-        await ws.close(WS_NOT_FOUND, "job not found")
-        return
-    if not is_stream_id(after):
-        await ws.close(
-            WS_BAD_REQUEST,
-            f"after must be a stream id like 1700000000000-0 (parts at most {STREAM_ID_PART_MAX})",
-        )
-        return
 
-    async def pump() -> None:
-        async for ev in follow(st, job_id, after):
-            if ev is not None:
-                await ws.send_text(ev.model_dump_json())
-        await ws.close(1000, "job finished")
+    async def owned(owner: str) -> bool:
+        rec = await st.store.get(job_id) if is_job_id(job_id) else None
+        return rec is not None and rec.owner == owner
 
-    async def watch() -> None:
-        while True:
-            msg = await ws.receive()
-            if msg["type"] == "websocket.disconnect":
-                return
-
-    st.metrics.event_clients += 1
-    tasks = [asyncio.create_task(pump()), asyncio.create_task(watch())]
-    try:
-        done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-        for t in pending:
-            t.cancel()
-        for t in pending:
-            with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
-                await t
-        for t in done:
-            exc = t.exception()
-            if exc is not None and not isinstance(exc, WebSocketDisconnect | RuntimeError):
-                log.warning("event websocket for %s ended with %r", job_id, exc)
-    finally:
-        st.metrics.event_clients -= 1
+    if await ws_open(ws, after, owned, "job"):
+        await ws_send(ws, st, follow(st, job_id, after), "job finished")
 
 
 @router.get(
@@ -170,25 +223,7 @@ async def events_sse(
     ] = None,
 ) -> StreamingResponse:
     await _owned(st, job_id, owner)
-    start = last_event_id or after or "0-0"
-
-    async def body() -> AsyncIterator[str]:
-        st.metrics.event_clients += 1
-        try:
-            yield "retry: 2000\n\n"
-            async for ev in follow(st, job_id, start):
-                if ev is None:
-                    yield ": keep-alive\n\n"
-                else:
-                    yield f"id: {ev.id}\nevent: {ev.type}\ndata: {ev.model_dump_json()}\n\n"
-        finally:
-            st.metrics.event_clients -= 1
-
-    return StreamingResponse(
-        body(),
-        media_type="text/event-stream",
-        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
-    )
+    return sse_response(st, follow(st, job_id, last_event_id or after or "0-0"))
 
 
 @router.get(

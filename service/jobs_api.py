@@ -8,7 +8,6 @@ import logging
 import shutil
 import time
 from typing import Annotated
-from urllib.parse import urlencode
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -25,13 +24,13 @@ from api_schema import (
 )
 from api_schema.errors import ERROR_STATUS, ErrorCode
 from api_schema.store import JobRecord, encode_fields, is_job_id, new_job_id, utcnow
-from service import blobs, job_input, queueing, webhooks
+from service import aggregate, blobs, job_input, queueing, webhooks
 from service.auth import Owner
 from service.errors import ApiError
 from service.probe import probe_upload
 from service.state import AppState, app_state
 from service.uploads import Upload, receive_upload
-from service.views import base_url, job_public, jobs_public
+from service.views import base_url, job_public, jobs_public, next_page_url
 
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
@@ -290,6 +289,12 @@ async def create_job(
     return await _public(st, fresh or rec, request)
 
 
+async def enqueue(st: AppState, rec: JobRecord) -> None:
+    """Enqueue the job's chain (a batch item's on the batch queues); a job that cannot be
+    queued is ``failed`` and the error is ApiError ``internal_error``."""
+    await _enqueue(st, rec)
+
+
 async def _enqueue(st: AppState, rec: JobRecord) -> None:
     try:
         ids = await run_in_threadpool(
@@ -301,6 +306,7 @@ async def _enqueue(st: AppState, rec: JobRecord) -> None:
             rec.generation,
             rec.options.preset,
             rec.options.stage_models(),
+            rec.batch_id is not None,
         )
     except Exception as exc:
         log.exception("enqueue failed for job %s", rec.id)
@@ -328,6 +334,9 @@ async def list_jobs(
     st: State,
     state: JobState | None = None,
     batch: Annotated[str | None, Query(pattern=r"^[A-Za-z0-9._-]{1,64}$")] = None,
+    batch_id: Annotated[
+        str | None, Query(pattern=r"^[0-9a-f]{23}$", description="items of this batch")
+    ] = None,
     cursor: Annotated[str | None, Query(pattern=r"^[0-9a-f]{23}$")] = None,
     limit: Annotated[int, Query(ge=1, le=100)] = 20,
 ) -> JobList:
@@ -336,26 +345,25 @@ async def list_jobs(
     scanned = 0
     chunk = max(limit * 2, 50)
     while len(found) < limit and scanned < MAX_LIST_SCAN:
-        ids = await st.store.page(owner, batch, pos, chunk)
+        ids = await st.store.page(owner, batch, pos, chunk, batch_id)
         if not ids:
             break
         for jid, rec in zip(ids, await st.store.get_many(ids), strict=True):
             pos = jid
             scanned += 1
-            if rec is not None and (state is None or rec.state == state):
+            if (
+                rec is not None
+                and rec.owner == owner
+                and (state is None or rec.state == state)
+                and (batch is None or rec.batch == batch)
+            ):
                 found.append(rec)
                 if len(found) == limit:
                     break
     items = await jobs_public(st, found, base_url(st, request))
-    more = pos is not None and bool(await st.store.page(owner, batch, pos, 1))
+    more = pos is not None and bool(await st.store.page(owner, batch, pos, 1, batch_id))
     next_cursor = pos if more else None
-    next_url = None
-    if next_cursor is not None:
-        query = urlencode(
-            {k: v for k, v in request.query_params.items() if k != "cursor"}
-            | {"cursor": next_cursor}
-        )
-        next_url = f"{base_url(st, request)}/v1/jobs?{query}"
+    next_url = next_page_url(st, request, "/v1/jobs", next_cursor)
     return JobList(items=items, next_cursor=next_cursor, next=next_url)
 
 
@@ -387,16 +395,39 @@ async def cancel_job(request: Request, rec: OwnedJob, st: State, response: Respo
             f"the job already {rec.state.value}",
             {"state": rec.state.value},
         )
+    running = await request_cancel(st, [rec])
+    if running:
+        response.status_code = 202
+    elif rec.batch_id:  # it may have been its batch's last item
+        await aggregate.trigger(st, rec.batch_id)
+    fresh = await st.store.get(rec.id)
+    return await _public(st, fresh or rec, request)
+
+
+async def request_cancel(st: AppState, recs: list[JobRecord]) -> set[str]:
+    """Cancel jobs that are not terminal: the flag first (a stage about to start sees it),
+    then their RQ jobs that have not started; a job with nothing running is ``canceled``
+    at once. The ids of the jobs whose running stage is still stopping."""
     now = utcnow()
-    await st.store.transition(
-        rec,
-        None,
-        "*",
-        LogEvent(job_id=rec.id, time=now, stage=rec.stage, message="cancel requested"),
-        encode_fields({"cancel_requested": True, "cancel_requested_at": now.timestamp()}),
-    )
-    running = await run_in_threadpool(queueing.cancel_pending, st.rq, rec.rq_ids)
-    if not running:
+    live = [r for r in recs if not r.state.terminal]
+    for rec in live:
+        await st.store.transition(
+            rec,
+            None,
+            "*",
+            LogEvent(job_id=rec.id, time=now, stage=rec.stage, message="cancel requested"),
+            encode_fields({"cancel_requested": True, "cancel_requested_at": now.timestamp()}),
+        )
+
+    def cancel_all() -> list[list[str]]:
+        return [queueing.cancel_pending(st.rq, rec.rq_ids) for rec in live]
+
+    still = await run_in_threadpool(cancel_all)
+    running: set[str] = set()
+    for rec, busy in zip(live, still, strict=True):
+        if busy:
+            running.add(rec.id)
+            continue
         await st.store.transition(
             rec,
             JobState.canceled,
@@ -410,10 +441,7 @@ async def cancel_job(request: Request, rec: OwnedJob, st: State, response: Respo
             ),
             encode_fields({"updated_at": now, "finished_at": now}),
         )
-    else:
-        response.status_code = 202
-    fresh = await st.store.get(rec.id)
-    return await _public(st, fresh or rec, request)
+    return running
 
 
 @router.post(
@@ -423,6 +451,7 @@ async def cancel_job(request: Request, rec: OwnedJob, st: State, response: Respo
     responses=error_responses(
         ErrorCode.job_not_found,
         ErrorCode.job_not_retryable,
+        ErrorCode.part_of_batch,
         ErrorCode.too_many_jobs,
         ErrorCode.disk_quota_exceeded,
         ErrorCode.invalid_options,
@@ -430,6 +459,12 @@ async def cancel_job(request: Request, rec: OwnedJob, st: State, response: Respo
     ),
 )
 async def retry_job(request: Request, rec: OwnedJob, st: State) -> JobPublic:
+    if rec.batch_id:
+        raise ApiError(
+            ErrorCode.part_of_batch,
+            "an item of a batch is not retried on its own; create a new batch",
+            {"batch_id": rec.batch_id},
+        )
     if rec.state not in (JobState.failed, JobState.canceled):
         raise ApiError(
             ErrorCode.job_not_retryable,
@@ -485,9 +520,17 @@ async def retry_job(request: Request, rec: OwnedJob, st: State) -> JobPublic:
     "/{job_id}",
     status_code=204,
     summary="Delete a finished job, its events and its files",
-    responses=error_responses(ErrorCode.job_not_found, ErrorCode.job_active),
+    responses=error_responses(
+        ErrorCode.job_not_found, ErrorCode.job_active, ErrorCode.part_of_batch
+    ),
 )
 async def delete_job(rec: OwnedJob, st: State) -> Response:
+    if rec.batch_id:
+        raise ApiError(
+            ErrorCode.part_of_batch,
+            "an item of a batch is deleted with its batch (DELETE /v1/batches/{id})",
+            {"batch_id": rec.batch_id},
+        )
     if not rec.state.terminal:
         raise ApiError(
             ErrorCode.job_active, "cancel the job before deleting it", {"state": rec.state.value}

@@ -1,4 +1,5 @@
-"""The API process's background work: webhook deliveries and the retention sweep.
+"""The API process's background work: webhook deliveries, the retention sweep, and the
+aggregate runs of batches that lost theirs (``service.aggregate.check_open``).
 
 Every API process runs this loop (``DM4D_MAINTENANCE``, default on), but only the one
 holding the Redis lock ``Keys.maintenance_lock`` works: it renews the lock on every pass,
@@ -16,12 +17,13 @@ import time
 
 from redis.exceptions import RedisError
 
-from service import retention
+from service import aggregate, retention
 from service.state import AppState
 from service.webhooks import Dispatcher
 
 log = logging.getLogger(__name__)
 LOCK_TTL_S = 10.0
+BATCH_CHECK_S = 1.0  # how often batches whose items all ended are checked for a lost aggregate
 
 # take or renew the lock: KEYS lock, ARGV token, ttl ms
 _LOCK_LUA = """
@@ -39,6 +41,7 @@ class Maintenance:
         self.dispatcher = Dispatcher(st)
         self._lock = st.store.r.register_script(_LOCK_LUA)
         self._next_sweep = 0.0
+        self._next_batch_check = 0.0
         self.holding = False
         # set from any thread (``stop``): the loop ends at its next pass and lets the lock
         # go, even where the server's own shutdown never reaches the lifespan's end (a
@@ -53,6 +56,9 @@ class Maintenance:
             return
         await self.dispatcher.tick()
         now = time.monotonic()
+        if now >= self._next_batch_check:
+            self._next_batch_check = now + BATCH_CHECK_S
+            await aggregate.check_open(self.st)
         if now >= self._next_sweep:
             self._next_sweep = now + self.st.settings.sweep_interval_s
             await retention.sweep(self.st)

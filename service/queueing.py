@@ -22,8 +22,11 @@ from rq.serializers import JSONSerializer
 
 from api_schema import WorkerPublic
 from api_schema.chain import (
+    AGGREGATE_TASK,
+    AGGREGATE_TIMEOUT_S,
     CAPABILITIES,
     Capability,
+    batch_queue_name,
     job_id_of,
     model_queue_name,
     queue_name,
@@ -47,10 +50,29 @@ def stage_retry(settings: ServiceSettings) -> Retry:
 
 
 def _queue(
-    conn: redis.Redis, settings: ServiceSettings, cap: str, model: str | None = None
+    conn: redis.Redis,
+    settings: ServiceSettings,
+    cap: str,
+    model: str | None = None,
+    batch: bool = False,
 ) -> Queue:
     name = model_queue_name(settings.queue, model) if model else queue_name(settings.queue, cap)
+    if batch:
+        name = batch_queue_name(name)
     return Queue(name, connection=conn, serializer=JSONSerializer)
+
+
+def _all_queues(conn: redis.Redis, settings: ServiceSettings) -> list[tuple[str, Queue]]:
+    """(label, queue) of every capability and model queue and of their batch twins."""
+    out: list[tuple[str, Queue]] = []
+    for batch in (False, True):
+        tail = "-batch" if batch else ""
+        out += [(f"{c}{tail}", _queue(conn, settings, c, batch=batch)) for c in CAPABILITIES]
+        out += [
+            (f"gpu-{m}{tail}", _queue(conn, settings, "gpu", m, batch))
+            for m in settings.model_names
+        ]
+    return out
 
 
 def enqueue_chain(
@@ -61,16 +83,18 @@ def enqueue_chain(
     generation: int,
     preset: str = "preview",
     models: Mapping[str, str] | None = None,
+    batch: bool = False,
 ) -> list[str]:
     """Each stage goes to the queue of its capability (``ServiceSettings.capability``), a
     stage in ``models`` (stage -> guidance model, ``JobOptions.stage_models``) to the queue
     of its model (``<queue>-gpu-<model>``: GPU workers holding it); ``depends_on`` chains
-    them across queues."""
+    them across queues. A batch item's stages go to the ``-batch`` twins of those queues
+    (``api_schema.chain.batch_queue_name``), which workers serve last."""
     prev: Job | None = None
     ids: list[str] = []
     for stage in stages:
         model = (models or {}).get(stage)
-        q = _queue(conn, settings, settings.capability(preset, stage), model)
+        q = _queue(conn, settings, settings.capability(preset, stage), model, batch)
         job = q.enqueue_call(
             TASK,
             args=(job_id, stage),
@@ -91,15 +115,14 @@ def enqueue_chain(
 def queue_report(
     conn: redis.Redis, settings: ServiceSettings, scan: int = 1000
 ) -> dict[str, tuple[int, float | None, int]]:
-    """Per capability queue, and per registered guidance model's queue (``gpu-<model>``):
+    """Per capability queue, per registered guidance model's queue (``gpu-<model>``) and
+    per batch twin of each (``cpu-batch``, ``gpu-batch``, ``gpu-<model>-batch``):
     (stages waiting, seconds the oldest of them has waited, live workers serving it), for
     autoscalers. The age is over the first ``scan`` waiting stages (retries go to the
     front, so the oldest is not always the first)."""
     now = datetime.now(UTC)
     out: dict[str, tuple[int, float | None, int]] = {}
-    queues: list[tuple[str, Queue]] = [(c, _queue(conn, settings, c)) for c in CAPABILITIES]
-    queues += [(f"gpu-{m}", _queue(conn, settings, "gpu", m)) for m in settings.model_names]
-    for label, q in queues:
+    for label, q in _all_queues(conn, settings):
         ids = q.get_job_ids(0, scan - 1)
         times = [
             _aware(j.enqueued_at)
@@ -122,8 +145,8 @@ def serving_workers(
 
 def list_workers(conn: redis.Redis, settings: ServiceSettings) -> list[WorkerPublic]:
     found: dict[str, Any] = {}
-    for cap in CAPABILITIES:
-        for w in Worker.all(connection=conn, queue=_queue(conn, settings, cap)):
+    for _, q in _all_queues(conn, settings):
+        for w in Worker.all(connection=conn, queue=q):
             found.setdefault(w.name, w)
     out = []
     for w in found.values():
@@ -154,15 +177,47 @@ def forget_worker(conn: redis.Redis, name: str) -> None:
 
 
 def release_scheduler_lock(conn: redis.Redis, queue: str, models: Sequence[str] = ()) -> None:
-    """Drop the RQ scheduler locks of the capability queues of ``queue`` (and of the queues
-    of guidance ``models``): a reaper killed with SIGKILL leaves them for a minute, and the
-    restarted reaper would not enqueue scheduled retries until then. Only for a deployment
-    with one reaper (``dm4d serve``), restarting it."""
+    """Drop the RQ scheduler locks of the capability queues of ``queue``, of the queues of
+    guidance ``models`` and of the batch twins of all: a reaper killed with SIGKILL leaves
+    them for a minute, and the restarted reaper would not enqueue scheduled retries until
+    then. Only for a deployment with one reaper (``dm4d serve``), restarting it."""
     from rq.scheduler import RQScheduler
 
     names = [queue_name(queue, c) for c in CAPABILITIES]
     names += [model_queue_name(queue, m) for m in models]
+    names += [batch_queue_name(n) for n in names]
     conn.delete(*(RQScheduler.get_locking_key(n) for n in names))
+
+
+PENDING = ("queued", "deferred", "scheduled", "started")
+
+
+def enqueue_aggregate(
+    conn: redis.Redis, settings: ServiceSettings, batch_id: str, rq_id: str
+) -> None:
+    """Enqueue a batch's aggregate run (``worker.batches.aggregate``) under ``rq_id`` on
+    the cpu batch queue; the caller won its claim (``AGGREGATE_CLAIM_LUA``)."""
+    _queue(conn, settings, "cpu", batch=True).enqueue_call(
+        AGGREGATE_TASK,
+        args=(batch_id,),
+        timeout=AGGREGATE_TIMEOUT_S,
+        result_ttl=RESULT_TTL_S,
+        failure_ttl=RESULT_TTL_S,
+        description=f"dm4d batch {batch_id} aggregate",
+        job_id=rq_id,
+    )
+
+
+def rq_status(conn: redis.Redis, rq_id: str) -> str | None:
+    """The RQ status of a job (queued, started, finished, failed, ...); None if unknown."""
+    from rq.exceptions import NoSuchJobError
+
+    try:
+        job = Job.fetch(rq_id, connection=conn, serializer=JSONSerializer)
+    except NoSuchJobError:
+        return None
+    status = job.get_status(refresh=False)
+    return None if status is None else str(status.value)
 
 
 def _aware(t: datetime | None) -> datetime | None:

@@ -28,7 +28,10 @@ DEFAULT_STAGE_TIMEOUTS: dict[str, int] = {
     "tracks": 1800,
     "dynamic": 8 * 3600,
     "export": 1800,
+    "evaluate": 1800,
 }
+# what a batch item runs after the server's stages (never in a plain job's default list)
+EVALUATE_STAGE = "evaluate"
 _NAME_RE = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
 _HEX64_RE = re.compile(r"^[0-9a-f]{64}$")
 MIN_KEY_LENGTH = 16
@@ -151,7 +154,8 @@ class ServiceSettings(StoreSettings):
     queue: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
     key_prefix: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
     stages: Annotated[list[str], NoDecode] = Field(
-        default_factory=lambda: [str(s) for s in STAGE_NAMES]
+        default_factory=lambda: [str(s) for s in STAGE_NAMES if s != EVALUATE_STAGE],
+        description="the stages a job runs (a batch item runs them and then 'evaluate')",
     )
     gpu_presets: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: ["paper"],
@@ -214,6 +218,12 @@ class ServiceSettings(StoreSettings):
         default=30, ge=1, description="Retry-After of a 429 too_many_jobs"
     )
     max_prefer_wait_s: int = Field(default=60, ge=0, le=600, description="cap of Prefer: wait=N")
+    max_batch_items: int = Field(
+        default=500,
+        ge=1,
+        description="most items (dataset items x variants) one batch may have; each item "
+        "also counts against DM4D_MAX_ACTIVE_JOBS_PER_KEY",
+    )
 
     @field_validator(
         "api_keys",
@@ -300,6 +310,16 @@ class ServiceSettings(StoreSettings):
     @property
     def jobs_dir(self) -> Path:
         return self.data_dir / "jobs"
+
+    @property
+    def batches_dir(self) -> Path:
+        """Batch folders (the upload while it is unpacked, then the report)."""
+        return self.data_dir / "batches"
+
+    @property
+    def batch_stages(self) -> list[str]:
+        """The stages of a batch item: the server's, then ``evaluate``."""
+        return [*(s for s in self.stages if s != EVALUATE_STAGE), EVALUATE_STAGE]
 
     def input_limits(self, preset: str) -> InputLimits:
         """What an input of a ``preset`` job may be (``max_input_frames`` caps both)."""

@@ -93,6 +93,9 @@ class JobStore:
             pipe.zadd(k.owner_jobs(record.owner), {record.id: 0})
             if record.batch:
                 pipe.zadd(k.owner_batch(record.owner, record.batch), {record.id: 0})
+            if record.batch_id:
+                pipe.zadd(k.batch_jobs(record.batch_id), {record.id: 0})
+                pipe.sadd(k.batch_active(record.batch_id), record.id)
             pipe.sadd(k.owner_active(record.owner), record.id)
             pipe.sadd(k.active(), record.id)
             pipe.hincrby(k.stats(), record.state.value, 1)
@@ -120,7 +123,7 @@ class JobStore:
     ) -> str | None:
         """Atomic conditional update (see TRANSITION_LUA); None when refused."""
         res = await self._transition(
-            keys=self.keys.transition_keys(record.id, record.owner),
+            keys=self.keys.transition_keys(record.id, record.owner, record.batch_id),
             args=transition_argv(new_state, allowed, event, fields),
         )
         return None if res is None else str(res)
@@ -135,6 +138,9 @@ class JobStore:
             pipe.zrem(k.owner_jobs(record.owner), record.id)
             if record.batch:
                 pipe.zrem(k.owner_batch(record.owner, record.batch), record.id)
+            if record.batch_id:
+                pipe.zrem(k.batch_jobs(record.batch_id), record.id)
+                pipe.srem(k.batch_active(record.batch_id), record.id)
             pipe.srem(k.owner_active(record.owner), record.id)
             pipe.srem(k.active(), record.id)
             pipe.hincrby(k.stats(), record.state.value, -1)
@@ -143,10 +149,22 @@ class JobStore:
             await self.release_idempotency(record.owner, record.idempotency_sha, record.id)
 
     async def page(
-        self, owner: str, batch: str | None, cursor: str | None, count: int
+        self,
+        owner: str,
+        batch: str | None,
+        cursor: str | None,
+        count: int,
+        batch_id: str | None = None,
     ) -> list[str]:
-        """Job ids of an owner, newest first, strictly older than ``cursor``."""
-        key = self.keys.owner_batch(owner, batch) if batch else self.keys.owner_jobs(owner)
+        """Job ids of an owner (with the label ``batch``, or the items of batch
+        ``batch_id``: the caller checks the owner), newest first, strictly older than
+        ``cursor``."""
+        if batch_id:
+            key = self.keys.batch_jobs(batch_id)
+        elif batch:
+            key = self.keys.owner_batch(owner, batch)
+        else:
+            key = self.keys.owner_jobs(owner)
         top = f"({cursor}" if cursor else "+"
         ids = await self.r.zrevrangebylex(key, top, "-", start=0, num=count)
         return [str(i) for i in ids]

@@ -46,7 +46,10 @@ def safe_filename(raw: str | None) -> str:
 
 
 class _Collector:
-    def __init__(self, dest: Path, max_bytes: int, quota: Quota | None) -> None:
+    def __init__(
+        self, dest: Path, max_bytes: int, quota: Quota | None, file_fields: tuple[str, ...]
+    ) -> None:
+        self.file_fields = file_fields
         self.dest = dest
         self.max_bytes = max_bytes
         self.quota = quota
@@ -83,9 +86,11 @@ class _Collector:
         _, params = parse_options_header(self._headers.get(b"content-disposition", b""))
         name = params.get(b"name", b"").decode("utf-8", "replace")
         self._part_name = name
-        if name in FILE_FIELDS:
+        if name in self.file_fields:
             if self.upload.path is not None:
-                self.error = ApiError(ErrorCode.invalid_request, "send exactly one video file")
+                self.error = ApiError(
+                    ErrorCode.invalid_request, f"send exactly one {self.file_fields[0]} file"
+                )
                 return
             self._part_is_file = True
             self.upload.filename = safe_filename(
@@ -142,24 +147,29 @@ def _too_large(limit: int) -> ApiError:
 
 
 async def receive_upload(
-    request: Request, dest: Path, max_bytes: int, quota: Quota | None = None
+    request: Request,
+    dest: Path,
+    max_bytes: int,
+    quota: Quota | None = None,
+    *,
+    file_fields: tuple[str, ...] = FILE_FIELDS,
+    form: str = "a 'video' file part and an 'options' JSON field",
+    missing: ApiError | None = None,
 ) -> Upload:
-    """Parse a multipart/form-data body; the file part (``video`` or ``file``) goes to
-    ``dest``. Raises ApiError (415/413/400/422) without reading further on a violation;
+    """Parse a multipart/form-data body; the file part (one of ``file_fields``: ``video``
+    or ``file`` for a job) goes to ``dest``. Raises ApiError (415/413/400/422) without
+    reading further on a violation (``missing``: the error for a body without the file);
     the caller removes what was written."""
     ctype, params = parse_options_header(request.headers.get("content-type", ""))
     if ctype != b"multipart/form-data" or b"boundary" not in params:
-        raise ApiError(
-            ErrorCode.unsupported_media_type,
-            "send multipart/form-data with a 'video' file part and an 'options' JSON field",
-        )
+        raise ApiError(ErrorCode.unsupported_media_type, f"send multipart/form-data with {form}")
     length = request.headers.get("content-length")
     if length and length.isdigit():
         if int(length) > max_bytes + 2 * MAX_FIELD_BYTES:
             raise _too_large(max_bytes)
         if quota is not None and int(length) > quota.left + 2 * MAX_FIELD_BYTES:
             raise quota.error()
-    collector = _Collector(dest, max_bytes, quota)
+    collector = _Collector(dest, max_bytes, quota, file_fields)
     callbacks = {
         "on_part_begin": collector.on_part_begin,
         "on_part_data": collector.on_part_data,
@@ -190,5 +200,5 @@ async def receive_upload(
     if collector.error is not None:
         raise collector.error
     if collector.upload.path is None:
-        raise ApiError(ErrorCode.missing_video, "the request has no 'video' file part")
+        raise missing or ApiError(ErrorCode.missing_video, "the request has no 'video' file part")
     return collector.upload

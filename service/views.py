@@ -8,6 +8,7 @@ import json
 import time
 from datetime import UTC, datetime, timedelta
 from typing import Any
+from urllib.parse import urlencode
 
 from fastapi import Request
 
@@ -28,6 +29,14 @@ from service.state import AppState
 def base_url(st: AppState, request: Request) -> str:
     """The absolute base URL clients reach this API at (``DM4D_PUBLIC_URL`` if set)."""
     return (st.settings.public_url or str(request.base_url)).rstrip("/")
+
+
+def next_page_url(st: AppState, request: Request, path: str, cursor: str | None) -> str | None:
+    """The absolute URL of the next page of a list: this request's query with ``cursor``."""
+    if cursor is None:
+        return None
+    query = {k: v for k, v in request.query_params.items() if k != "cursor"} | {"cursor": cursor}
+    return f"{base_url(st, request)}{path}?{urlencode(query)}"
 
 
 def output_path(job_id: str, name: str) -> str:
@@ -113,6 +122,7 @@ def to_public(
         options=rec.options,
         input=rec.input,
         batch=rec.options.batch,
+        batch_id=rec.batch_id,
         name=rec.options.name,
         created_at=rec.created_at,
         updated_at=rec.updated_at,

@@ -60,14 +60,29 @@ def _main(args: argparse.Namespace) -> int:
     from worker.rq_glue import make_worker, wait_for_redis
     from worker.tasks import record_killed_horse
 
+    _preload_runner(settings.stage_runner)
     conn = redis.Redis.from_url(settings.redis_url)
     wait_for_redis(conn, settings.redis_retry_max_s)
     worker = make_worker(settings, conn, name=args.name, on_horse_killed=record_killed_horse)
     log.info(
         "worker %s on queues %s (runner: %s)",
         worker.name,
-        ",".join(settings.queues),
+        ",".join(settings.listen_queues),
         settings.stage_runner,
     )
     worker.work(burst=args.burst, logging_level=logging.getLevelName(logging.getLogger().level))
     return 0
+
+
+def _preload_runner(spec: str) -> None:
+    """Import the stage runner (for ``pipeline``: torch and every stage module) in this
+    process: each stage runs in a work-horse forked from it, which then inherits the
+    modules instead of importing them again (~2.5 s a stage on 2 cores). Nothing runs on
+    torch here, so no thread pool exists at the fork. A runner that cannot be loaded is
+    left to each job to report."""
+    from worker.runner import load_runner
+
+    try:
+        load_runner(spec).interrupted  # noqa: B018 - the property imports the runner
+    except Exception as exc:  # the job that needs it fails with the reason
+        log.warning("stage runner %s not preloaded: %s", spec, exc)

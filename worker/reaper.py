@@ -44,17 +44,22 @@ class Reaper:
         self.store: WorkerStore = store or store_for(settings)
         self.queues = [
             Queue(name, connection=self.conn, serializer=JSONRetrySerializer)
-            for name in settings.all_queues
+            for name in settings.reaped_queues
         ]
         self.registries = [StartedJobRegistry(queue=q) for q in self.queues]
         self.scheduler = RQScheduler(
-            settings.all_queues, connection=self.conn, serializer=JSONRetrySerializer
+            settings.reaped_queues, connection=self.conn, serializer=JSONRetrySerializer
         )
         self.ticks = 0
 
     def tick(self) -> None:
         for registry in self.registries:
             registry.cleanup()
+        for q in self.queues:
+            # RQ leaves a next stage "ready" (not queued) when its enqueue loses a race
+            # (workers ending stages of one queue at once: "changed while enqueueing;
+            # skipping for now") until a worker's 10-minute maintenance; enqueue it now
+            q.ready_job_registry.cleanup()
         if not self.scheduler.acquired_locks or self.ticks % 10 == 0:
             self.scheduler.acquire_locks()
         if self.scheduler.acquired_locks:
@@ -88,7 +93,7 @@ class Reaper:
     def run(self, stop: threading.Event) -> None:
         log.info(
             "reaper on queues %s every %.1f s",
-            ",".join(self.settings.all_queues),
+            ",".join(self.settings.reaped_queues),
             self.settings.reaper_interval_s,
         )
         while not stop.is_set():

@@ -250,7 +250,7 @@ def make_worker(
     Dm4dWorker.redis_retry_max_s = settings.redis_retry_max_s
     Dm4dWorker.max_connection_wait_time = settings.redis_retry_max_s
     worker = Dm4dWorker(
-        settings.queues,
+        settings.listen_queues,  # normal queues first: batches wait behind single jobs
         name=name,
         connection=conn,
         serializer=JSONRetrySerializer,

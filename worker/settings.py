@@ -8,8 +8,15 @@ from pydantic import AliasChoices, Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from api_schema.blobstore import StoreSettings
-from api_schema.chain import CAPABILITIES, model_queue_name, queue_name
+from api_schema.chain import CAPABILITIES, batch_queue_name, model_queue_name, queue_name
 from api_schema.jobs import model_registry, model_registry_names
+
+# DM4D_METRIC_MODELS name -> the evaluate stage's setting that takes its folder
+METRIC_MODELS: dict[str, str] = {
+    "lpips": "evaluate.lpips_path",
+    "clip": "evaluate.clip_path",
+    "fvd": "evaluate.fvd_path",
+}
 
 
 class WorkerSettings(StoreSettings):
@@ -44,6 +51,17 @@ class WorkerSettings(StoreSettings):
         gt=0.0,
         description="with a remote artifact store: how often a running stage's new "
         "checkpoint is looked for and uploaded",
+    )
+    metric_models: str = Field(
+        default="",
+        description="'lpips=/models/lpips,clip=/models/clip,fvd=/models/i3d': local weight "
+        "folders of the learned metrics of the evaluate stage (names lpips, clip, fvd); a "
+        "metric without one is reported absent, never downloaded",
+    )
+    report_writer: str = Field(
+        default="worker.report:write_report",
+        pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$",
+        description="the 'module:function' that writes a batch's report files",
     )
     key_prefix: str = Field(default="dm4d", pattern=r"^[A-Za-z0-9_.-]+$")
     stage_runner: str = Field(
@@ -86,9 +104,25 @@ class WorkerSettings(StoreSettings):
         model_registry(v, strict=True)  # DM4D_MODELS must be name=path items
         return v
 
+    @field_validator("metric_models")
+    @classmethod
+    def _metric_registry(cls, v: str) -> str:
+        unknown = [n for n in model_registry(v, strict=True) if n not in METRIC_MODELS]
+        if unknown:
+            raise ValueError(
+                f"DM4D_METRIC_MODELS: unknown metric {unknown[0]!r} (known: "
+                f"{', '.join(METRIC_MODELS)})"
+            )
+        return v
+
     @property
     def jobs_dir(self) -> Path:
         return self.data_dir / "jobs"
+
+    @property
+    def batches_dir(self) -> Path:
+        """Batch folders (reports): ``<data_dir>/batches/<id>``."""
+        return self.data_dir / "batches"
 
     @property
     def model_queues(self) -> list[str]:
@@ -112,3 +146,20 @@ class WorkerSettings(StoreSettings):
         """Every capability's queue and those of ``models`` (the reaper looks after all of
         them: give it the same DM4D_MODELS as the API)."""
         return [queue_name(self.queue, c) for c in CAPABILITIES] + self.model_queues
+
+    @property
+    def batch_queues(self) -> list[str]:
+        """The batch twins of ``queues`` (``<queue>-batch``), in the same order."""
+        return [batch_queue_name(q) for q in self.queues]
+
+    @property
+    def listen_queues(self) -> list[str]:
+        """What the worker takes work from, in order: every queue of ``queues`` before any
+        batch queue, so a batch's items never hold up a single job by more than the stage
+        running when it came."""
+        return self.queues + self.batch_queues
+
+    @property
+    def reaped_queues(self) -> list[str]:
+        """``all_queues`` and their batch twins (the reaper's and the scheduler's)."""
+        return self.all_queues + [batch_queue_name(q) for q in self.all_queues]

@@ -13,7 +13,9 @@ from typing import TYPE_CHECKING, Any
 
 from api_schema import JobOptions
 from api_schema.jobs import model_registry
+from api_schema.settings import pipeline_settings
 from pipeline import fileio
+from worker.settings import METRIC_MODELS
 
 if TYPE_CHECKING:
     from pipeline.config import PipelineConfig
@@ -24,19 +26,32 @@ def _pipeline(module: str) -> Any:
 
 
 def build_config(
-    options: JobOptions, matting_models: str = "", models: str = "", stage: str | None = None
+    options: JobOptions,
+    matting_models: str = "",
+    models: str = "",
+    stage: str | None = None,
+    *,
+    metric_models: str = "",
 ) -> PipelineConfig:
     """The pipeline config of a job (for ``stage``; None: every stage): the preset, then the
-    client's overrides. A matting model is chosen by name from the ``matting_models``
+    client's overrides (its options, then its ``settings``, checked at the API against the
+    settings schema). A matting model is chosen by name from the ``matting_models``
     registry, the guidance model (``guidance.model_path``) from ``models`` (DM4D_MODELS),
-    never a client path. A guided stage whose model this worker does not hold is
-    GuidanceUnavailable; the job's other stages run without the path."""
+    the learned metrics' weights (``evaluate.lpips_path``, ...) from ``metric_models``
+    (DM4D_METRIC_MODELS), never a client path. A guided stage whose model this worker does
+    not hold is GuidanceUnavailable; the job's other stages run without the path."""
     preset = _pipeline("pipeline.config").preset
     overrides: dict[str, Any] = {}
     for field, key in JobOptions.config_keys().items():
         value = getattr(options, field)
         if value is not None:
             overrides[key] = value
+    overrides.update(options.settings or {})
+    known = pipeline_settings()
+    for name, path in model_registry(metric_models).items():
+        metric_key = METRIC_MODELS.get(name)
+        if metric_key is not None and metric_key in known:  # the evaluate stage's settings
+            overrides[metric_key] = path
     if options.matting_model is not None:
         matting = _pipeline("pipeline.stages.matting")
         registry = matting.parse_registry(matting_models)

@@ -43,7 +43,7 @@ class WorkerStore:
         fields: dict[str, object] | None = None,
     ) -> str | None:
         res = self._transition(
-            keys=self.keys.transition_keys(rec.id, rec.owner),
+            keys=self.keys.transition_keys(rec.id, rec.owner, rec.batch_id),
             args=transition_argv(new_state, allowed, event, encode_fields(fields or {})),
         )
         return None if res is None else str(res)

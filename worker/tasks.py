@@ -38,7 +38,7 @@ from api_schema.chain import generation_of
 from api_schema.errors import ErrorCode
 from api_schema.jobs import MaskInfo
 from api_schema.store import JobRecord, encode_fields, utcnow
-from worker import artifacts, rq_glue
+from worker import artifacts, batches, rq_glue
 from worker.lease import Lease, LeaseBusy
 from worker.runner import RunnerNotFound, StageRunner, load_runner
 from worker.settings import WorkerSettings
@@ -156,7 +156,9 @@ class StageTask:
                     f"the pipeline has no {stage!r} stage",
                     rq_job,
                 )
-            config = build_config(rec.options, s.matting_models, s.models, stage)
+            config = build_config(
+                rec.options, s.matting_models, s.models, stage, metric_models=s.metric_models
+            )
             write_config(job_dir, config)
         except runner.deterministic as exc:  # e.g. an unknown matting model
             code = str(getattr(exc, "code", ErrorCode.stage_failed.value))
@@ -165,7 +167,9 @@ class StageTask:
             return self._failed(rec, stage, ErrorCode.invalid_input, str(exc), rq_job)
         sync = JobSync(s.open_store(s.jobs_dir), rec.id, job_dir)
         # what the stage reads (earlier stages) and resumes from (its own folder)
-        pulled = sync.pull(rec.stages[: rec.stages.index(stage) + 1])
+        # (evaluate also reads the ground truth a batch placed beside the input)
+        folders = rec.stages[: rec.stages.index(stage) + 1]
+        pulled = sync.pull([*folders, "truth"] if stage == "evaluate" else folders)
         if pulled:
             log.info("job %s %s: %d files from the artifact store", rec.id, stage, pulled)
         sink = RedisProgressSink(
@@ -213,6 +217,7 @@ class StageTask:
         fresh = self.store.get(rec.id) or rec
         if stage == rec.stages[-1]:
             self.store.finish(fresh, JobState.succeeded, stage, progress=1.0)
+            self._ended(fresh, rq_job)
         elif fresh.cancel_requested:  # the cancel came as the stage was finishing
             self._canceled(fresh, stage, rq_job)
             return {"canceled": True}
@@ -235,7 +240,13 @@ class StageTask:
     ) -> None:
         self.store.finish(rec, JobState.canceled, stage)
         rq_glue.cancel_pending(rq_job.connection if rq_job else None, rec.rq_ids, self.settings)
+        self._ended(rec, rq_job)
         log.info("job %s canceled in %s at step %s", rec.id, stage, step)
+
+    def _ended(self, rec: JobRecord, rq_job: Job | None) -> None:
+        """The job is terminal: the last item of a batch starts its aggregate."""
+        conn = rq_job.connection if rq_job else None
+        batches.after_item_terminal(self.store, self.settings, rec, conn)
 
     def _failed(
         self, rec: JobRecord, stage: str, code: ErrorCode | str, message: str, rq_job: Job | None
@@ -244,6 +255,7 @@ class StageTask:
         err = ErrorBody(code=code_s, message=message, detail={"stage": stage})
         self.store.finish(rec, JobState.failed, stage, error=err)
         rq_glue.cancel_pending(rq_job.connection if rq_job else None, rec.rq_ids, self.settings)
+        self._ended(rec, rq_job)
         log.info("job %s failed in %s: %s %s", rec.id, stage, code_s, message)
         return {"failed": code_s}
 
@@ -325,3 +337,4 @@ def handle_failure(
     )
     store.finish(rec, JobState.failed, stage, error=err)
     rq_glue.cancel_pending(job.connection, rec.rq_ids, settings)
+    batches.after_item_terminal(store, settings, rec, job.connection)

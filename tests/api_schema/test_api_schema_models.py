@@ -241,7 +241,7 @@ def test_job_options_take_types_and_bounds_from_the_settings() -> None:
         return branches[0] if len(branches) == 1 else schema
 
     keys = JobOptions.config_keys()
-    assert len(keys) == 13
+    assert len(keys) == 14
     for field, key in keys.items():
         mine = value(JobOptions.model_json_schema()["properties"][field])
         theirs = value(pipeline_settings()[key])

@@ -38,7 +38,7 @@ def test_help_documents_the_environment_and_the_keys(
         assert text in out, text
 
 
-def test_unknown_and_pipeline_only_keys_fail_before_any_upload(
+def test_unknown_keys_and_refused_settings_fail_before_any_upload(
     videos: dict[str, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
     down = f"http://127.0.0.1:{free_port()}"  # never contacted: the check comes first
@@ -49,8 +49,11 @@ def test_unknown_and_pipeline_only_keys_fail_before_any_upload(
     )
     assert submit([*base, "--set", "n_frame=3"]) == 2
     assert "did you mean 'n_frames'?" in one_line(capsys)
-    assert submit([*base, "--set", "coarse.grid=64"]) == 2
-    assert "pipeline setting the service does not take" in one_line(capsys)
+    # any pipeline setting a job may set goes to `settings`; a local path never
+    assert submit([*base, "--set", "preprocess.matting_model_path=/etc/x.onnx"]) == 2
+    assert "'preprocess.matting_model_path' cannot be set by a job" in one_line(capsys)
+    assert submit([*base, "--set", "coarse.grid=5000"]) == 2
+    assert "setting 'coarse.grid' must lie in" in one_line(capsys)
     assert submit([*base, "--set", "refine.steps=-4"]) == 2
     assert one_line(capsys).startswith("dm4d submit: refine_steps: Input should be greater")
 

@@ -16,10 +16,12 @@ from typing import Any
 import httpx
 import pytest
 from svc_stack import ALICE, BOB, Stack, alive, post_video
+from websockets.exceptions import ConnectionClosedOK
 from websockets.sync.client import connect
 
 pytestmark = pytest.mark.redis
 TERMINAL = {"succeeded", "failed", "canceled"}
+WS_RECV_TIMEOUT_S = 60.0
 
 
 def create(stack: Stack, video: Path, **options: Any) -> dict[str, Any]:
@@ -57,10 +59,12 @@ def ws_events(
     with connect(
         ws_url(stack, job_id, after), additional_headers={"Authorization": f"Bearer {ALICE}"}
     ) as ws:
-        for raw in ws:
-            out.append(json.loads(raw))
-            if limit is not None and len(out) >= limit:
+        while limit is None or len(out) < limit:
+            try:
+                raw = ws.recv(timeout=WS_RECV_TIMEOUT_S)  # a lost event fails, never hangs
+            except ConnectionClosedOK:
                 break
+            out.append(json.loads(raw))
     return out
 
 

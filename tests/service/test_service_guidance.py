@@ -68,7 +68,9 @@ def test_guidance_without_a_registered_model_is_refused_at_submit(
         body = _error(
             post_video(c, videos["good"], **{"guidance.model_path": "/etc"}), 422, "invalid_options"
         )
-        assert body["detail"]["errors"][0]["loc"] == ["guidance.model_path"]
+        err = body["detail"]["errors"][0]
+        assert err["loc"] == ["settings"], err  # a dotted key is a setting, and refused
+        assert "'guidance.model_path' cannot be set by a job" in err["msg"], err
         # guidance=none asks for nothing
         assert post_video(c, videos["good"], **{"refine.guidance": "none"}).status_code == 201
         assert len(c.get("/v1/jobs").json()["items"]) == 1
@@ -110,7 +112,14 @@ def test_the_worker_maps_the_name_to_its_folder(mstack: Stack, videos: dict[str,
     mstack.start_worker(DM4D_STAGE_RUNNER=RECORDING_SPEC, DM4D_MODELS="stable=/srv/sz123")
     with mstack.client() as c:
         (w,) = _wait_workers(c, 1)
-        assert w["queues"] == ["dm4d-gpu-stable", "dm4d-gpu", "dm4d"]
+        assert w["queues"] == [
+            "dm4d-gpu-stable",
+            "dm4d-gpu",
+            "dm4d",
+            "dm4d-gpu-stable-batch",
+            "dm4d-gpu-batch",
+            "dm4d-batch",
+        ]
         job_id = _post_guided(c, videos["good"], "stable")
         job = wait_job(c, job_id, lambda j: j["state"] == "succeeded", 40)
     trace = mstack.data_dir / "jobs" / job["id"] / "stub-trace"

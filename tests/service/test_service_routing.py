@@ -34,7 +34,7 @@ def test_gpu_stages_wait_for_a_gpu_worker(stack: Stack, videos: dict[str, Path])
         assert gauge(text, "dm4d_queue_workers", "cpu") == 1
         assert gauge(text, "dm4d_queue_workers", "gpu") == 0
         workers = c.get("/v1/workers").json()["items"]
-        assert [w["queues"] for w in workers] == [["dm4d"]]
+        assert [w["queues"] for w in workers] == [["dm4d", "dm4d-batch"]]
 
         stack.start_worker(DM4D_SERVES="gpu")
         wait_job(c, paper_id, lambda j: j["state"] == "succeeded", 40)

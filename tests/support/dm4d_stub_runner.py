@@ -17,6 +17,12 @@ project's writers on ``dm4d_export_examples``' twisting torus, for the dashboard
 ``DM4D_STUB_FAIL_SEED=<n>``: a job whose ``seed`` is n fails in preprocess with a coded
 error (``StubFailure``, deterministic: no retry), as a video without a foreground does.
 
+The evaluate stub also writes ``evaluate/metrics.json`` in the evaluate stage's schema
+(``pipeline/stages/evaluate.py``) with numbers derived from the options only
+(:func:`stub_metric_values`: the skinning and the seed), so tests can predict a batch's
+aggregate; the truth metrics are absent (``null`` with a reason), as for a job without
+ground truth.
+
 Steps per stage: ``config.<stage>.steps`` where the section has one (refine, dynamic),
 else ``DM4D_STUB_STEPS``; each step sleeps ``DM4D_STUB_STEP_S``. Every executed step
 appends ``<pid> <time> <step>`` to ``<job_dir>/stub-trace/<stage>.log`` so tests can check
@@ -121,6 +127,48 @@ def _write_preview(video: Path, poster: Path, n: int = 24, size: int = 64) -> No
         Image.fromarray(frames[0]).save(tmp, format="PNG")
 
 
+SKINNINGS = ("lbs", "dqs", "hybrid")
+
+
+def stub_metric_values(skinning: str, seed: int = 0) -> dict[str, float]:
+    """The metrics the evaluate stub reports for a job with this ``dynamic.skinning`` and
+    ``seed`` (the others are absent)."""
+    k = SKINNINGS.index(skinning)
+    return {
+        "ref_psnr": 20.0 + 2.0 * k + 0.5 * seed,
+        "ref_ssim": 0.80 + 0.05 * k,
+        "ref_mask_iou": 0.90 + 0.02 * k,
+        "temporal_smoothness": 0.01 * (3 - k),
+    }
+
+
+def _write_metrics(job_dir: Path, config: Any) -> None:
+    from api_schema.batches import METRIC_NAMES
+
+    skinning = str(getattr(getattr(config, "dynamic", None), "skinning", "hybrid"))
+    known = stub_metric_values(skinning, int(getattr(config, "seed", 0)))
+    values: dict[str, float | None] = {key: known.get(key) for key in METRIC_NAMES}
+    no_truth = "no ground truth (the job has no truth/ folder)"
+    stages = {}
+    for stage in STAGE_ORDER:
+        path = job_dir / stage / "manifest.json"
+        if stage != "evaluate" and path.exists():
+            m = json.loads(path.read_text())
+            stages[stage] = {"seconds": m.get("seconds"), "peak_rss_mb": None, "peak_cuda_mb": None}
+    metrics = {
+        "version": 1,
+        "metrics": values,
+        "absent": {k: no_truth for k, v in values.items() if v is None},
+        "per_frame": {
+            k: [known[k] - 0.01, known[k], known[k] + 0.01] for k in ("ref_psnr", "ref_ssim")
+        },
+        "per_view": {},
+        "stages": stages,
+        "thumbnails": {},
+    }
+    _atomic_json(job_dir / "evaluate" / "metrics.json", metrics)
+
+
 def _write_3d(export_dir: Path) -> None:
     """A real animated GLB (12 morph-target frames of a vertex-coloured torus) and frame 0's
     Gaussians as a 3DGS PLY."""
@@ -196,6 +244,8 @@ def run_stage(
             _write_preview(stage_dir / "preview.mp4", stage_dir / "poster.png")
         if os.environ.get("DM4D_STUB_3D") == "1":
             _write_3d(stage_dir)
+    if stage == "evaluate":
+        _write_metrics(job_dir, config)
     _atomic_json(manifest, {**want, "seconds": time.monotonic() - t0, "finished_at": time.time()})
     ckpt_path.unlink(missing_ok=True)
     if sink is not None:
@@ -243,3 +293,17 @@ def recording_run_stage(job_dir: Path, stage: str, config: Any, **kw: Any) -> Pa
 
 RECORDING = FuncRunner(recording_run_stage, deterministic=(StubFailure,))
 RECORDING_SPEC = "dm4d_stub_runner:RECORDING"
+
+
+def slow_write_report(*args: Any, **kw: Any) -> Any:
+    """A report writer (``DM4D_REPORT_WRITER=dm4d_stub_runner:slow_write_report``) that
+    first leaves ``<out_dir>/.aggregate-started-<pid>`` and sleeps
+    ``DM4D_STUB_REPORT_S`` seconds (a window to kill the aggregate run's worker in), then
+    writes the real report."""
+    from worker.report import write_report
+
+    out_dir = Path(args[2] if len(args) > 2 else kw["out_dir"])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / f".aggregate-started-{os.getpid()}").write_text(f"{time.time():.6f}\n")
+    time.sleep(float(os.environ.get("DM4D_STUB_REPORT_S", "30")))
+    return write_report(*args, **kw)

@@ -241,8 +241,7 @@ def test_coarse_sds_gradient_reaches_the_gaussians(job, model):
     hook = ViewsSds(term, term.condition(pre.frames.rgb[:1], pre.camera))
     gen = torch.Generator().manual_seed(0)
     params = {
-        k: v.requires_grad_(True)
-        for k, v in coarse_gaussians.init_params(64, 0.5, gen).items()
+        k: v.requires_grad_(True) for k, v in coarse_gaussians.init_params(64, 0.5, gen).items()
     }
     g = coarse_gaussians._activate(params)
     assert isinstance(g, Gaussians)

@@ -18,6 +18,7 @@ pytest.importorskip("transformers")
 
 from pipeline.config import preset  # noqa: E402
 from pipeline.deform import DeformationNetwork  # noqa: E402
+from pipeline.geometry import remesh  # noqa: E402
 from pipeline.geometry.binding import surface_gaussians_to_gaussians  # noqa: E402
 from pipeline.guidance.tiny import write_tiny_model  # noqa: E402
 from pipeline.runner import StageInterrupted, run_pipeline, run_stage  # noqa: E402
@@ -212,8 +213,13 @@ def test_coarse_gaussians_run_with_zero123(job, model, tmp_path):
     run_stage(straight, "coarse", cfg)
     from pipeline.stages import coarse
 
-    m = coarse.load(straight / "coarse").metrics["info"]["gaussians"]
+    res = coarse.load(straight / "coarse")
+    m = res.metrics["info"]["gaussians"]
     assert m["novel_view_loss"] and m["steps"] == 4
+    # the route's mesh is watertight with the guidance term too
+    faces = res.mesh.faces.numpy()
+    assert remesh.is_watertight(faces)
+    assert remesh.signed_volume(res.mesh.verts.numpy(), faces) > 0
     assert math.isfinite(m["final_losses"]["novel"]) and m["final_losses"]["novel"] > 0
     resumed = _copy(job, tmp_path / "b", ("input", "input.json", "config.json", "preprocess"))
     calls = {"n": 0}

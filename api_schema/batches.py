@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, field_validator
 from api_schema.errors import ErrorBody
 from api_schema.jobs import JobOptions, JobState, SettingValue
 from api_schema.settings import SettingError, resolve_setting_key
+from api_schema.store import decode_hash, encode_hash
 
 MAX_VARY_KEYS = 8
 MAX_VARY_VALUES = 64
@@ -233,19 +234,7 @@ class BatchRecord(BaseModel):
 
     @classmethod
     def from_hash(cls, raw: dict[str, str]) -> BatchRecord:
-        data: dict[str, Any] = {}
-        for name, field in cls.model_fields.items():
-            if name not in raw:
-                continue
-            value = raw[name]
-            if name in _BATCH_JSON:
-                data[name] = json.loads(value) if value else None
-            elif value == "" and field.default is None:
-                data[name] = None
-            elif name == "cancel_requested":
-                data[name] = value == "1"
-            else:
-                data[name] = value
+        data = decode_hash(cls, raw, _BATCH_JSON)
         for name in ("vary", "options", "items"):
             if data.get(name) is None:
                 data.pop(name, None)
@@ -257,21 +246,7 @@ _BATCH_JSON = frozenset({"vary", "options", "items", "aggregate", "report", "err
 
 def encode_batch_fields(values: dict[str, Any]) -> dict[str, str]:
     """Hash field strings for (a subset of) ``BatchRecord`` fields as JSON-mode values."""
-    out: dict[str, str] = {}
-    for k, v in values.items():
-        if k in _BATCH_JSON:
-            out[k] = "" if v is None else json.dumps(v, separators=(",", ":"))
-        elif isinstance(v, bool):
-            out[k] = "1" if v else "0"
-        elif v is None:
-            out[k] = ""
-        elif isinstance(v, datetime):
-            out[k] = v.isoformat()
-        elif isinstance(v, Enum):
-            out[k] = str(v.value)
-        else:
-            out[k] = str(v)
-    return out
+    return encode_hash(values, _BATCH_JSON)
 
 
 def encode_batch_event(event: BaseModel) -> tuple[str, str]:

@@ -55,6 +55,7 @@ import secrets
 import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from enum import Enum
 from typing import Any
 
 from pydantic import BaseModel, Field
@@ -244,19 +245,7 @@ class JobRecord(BaseModel):
 
     @classmethod
     def from_hash(cls, raw: dict[str, str]) -> JobRecord:
-        data: dict[str, Any] = {}
-        for name, field in cls.model_fields.items():
-            if name not in raw:
-                continue
-            value = raw[name]
-            if name in _JSON_FIELDS:
-                data[name] = json.loads(value) if value else None
-            elif value == "" and field.default is None:
-                data[name] = None
-            elif name == "cancel_requested":
-                data[name] = value == "1"
-            else:
-                data[name] = value
+        data = decode_hash(cls, raw, _JSON_FIELDS)
         data["stage_seconds"] = {
             k.split(":", 1)[1]: float(v) for k, v in raw.items() if k.startswith("seconds:")
         }
@@ -270,11 +259,13 @@ class JobRecord(BaseModel):
 _JSON_FIELDS = frozenset({"stages", "error", "options", "input", "rq_ids", "mask", "expired"})
 
 
-def encode_fields(values: dict[str, Any]) -> dict[str, str]:
-    """Hash field strings for (a subset of) ``JobRecord`` fields given as JSON-mode values."""
+def encode_hash(values: dict[str, Any], json_fields: frozenset[str]) -> dict[str, str]:
+    """Redis hash field strings for a record's fields given as JSON-mode values: the
+    ``json_fields`` as compact JSON ("" for None), booleans "1"/"0", None "", datetimes in
+    ISO form, enums by value, the rest ``str``. ``decode_hash`` reads them back."""
     out: dict[str, str] = {}
     for k, v in values.items():
-        if k in _JSON_FIELDS:
+        if k in json_fields:
             out[k] = "" if v is None else json.dumps(v, separators=(",", ":"))
         elif isinstance(v, bool):
             out[k] = "1" if v else "0"
@@ -282,11 +273,38 @@ def encode_fields(values: dict[str, Any]) -> dict[str, str]:
             out[k] = ""
         elif isinstance(v, datetime):
             out[k] = v.isoformat()
-        elif isinstance(v, JobState):
-            out[k] = v.value
+        elif isinstance(v, Enum):
+            out[k] = str(v.value)
         else:
             out[k] = str(v)
     return out
+
+
+def decode_hash(
+    model: type[BaseModel], raw: dict[str, str], json_fields: frozenset[str]
+) -> dict[str, Any]:
+    """The inverse of ``encode_hash`` for ``model``'s fields present in ``raw``: values
+    ready for ``model_validate`` ("" is None where the field defaults to None; the one
+    boolean field, ``cancel_requested``, from "1"/"0")."""
+    data: dict[str, Any] = {}
+    for name, field in model.model_fields.items():
+        if name not in raw:
+            continue
+        value = raw[name]
+        if name in json_fields:
+            data[name] = json.loads(value) if value else None
+        elif value == "" and field.default is None:
+            data[name] = None
+        elif name == "cancel_requested":
+            data[name] = value == "1"
+        else:
+            data[name] = value
+    return data
+
+
+def encode_fields(values: dict[str, Any]) -> dict[str, str]:
+    """Hash field strings for (a subset of) ``JobRecord`` fields given as JSON-mode values."""
+    return encode_hash(values, _JSON_FIELDS)
 
 
 def encode_event(event: BaseModel) -> tuple[str, str]:

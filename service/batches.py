@@ -20,7 +20,7 @@ from typing import Any
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
-from api_schema import InputInfo, JobOptions, JobState, StatusEvent
+from api_schema import JobOptions, JobState, StatusEvent
 from api_schema.batches import (
     BatchItemPublic,
     BatchItemRecord,
@@ -356,16 +356,7 @@ async def make_items(
                     owner=owner,
                     stages=s.batch_stages,
                     options=opts,
-                    input=InputInfo(
-                        filename=name,
-                        size_bytes=size_of(item),
-                        kind=probe.kind,
-                        frames=probe.frames,
-                        width=probe.width,
-                        height=probe.height,
-                        fps=probe.fps,
-                        codec=probe.codec,
-                    ),
+                    input=probe.input_info(name, size_of(item)),
                     created_at=now,
                     updated_at=now,
                     public_base=public_base,

@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from service.cli import _err, _out
+
 PROG = "dm4d eval"
 # what a folder given as DATASET may hold before it is zipped (the server has its own limits)
 MAX_MEMBERS = 20_000
@@ -76,16 +78,6 @@ class EvalError(Exception):
     def __init__(self, message: str, status: int = 1) -> None:
         super().__init__(message)
         self.status = status
-
-
-def _out(text: str) -> None:
-    sys.stdout.write(text + "\n")
-    sys.stdout.flush()
-
-
-def _err(text: str) -> None:
-    sys.stderr.write(text + "\n")
-    sys.stderr.flush()
 
 
 # -- arguments ---------------------------------------------------------------------------

@@ -14,7 +14,6 @@ from fastapi.concurrency import run_in_threadpool
 
 from api_schema import (
     ErrorBody,
-    InputInfo,
     JobList,
     JobOptions,
     JobPublic,
@@ -248,16 +247,7 @@ async def create_job(
             owner=owner,
             stages=job_input.stages_for(opts, st),
             options=opts,
-            input=InputInfo(
-                filename=upload.filename,
-                size_bytes=upload.size,
-                kind=probe.kind,
-                frames=probe.frames,
-                width=probe.width,
-                height=probe.height,
-                fps=probe.fps,
-                codec=probe.codec,
-            ),
+            input=probe.input_info(upload.filename, upload.size),
             created_at=now,
             updated_at=now,
             idempotency_sha=key_sha,

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Literal
 
 from api_schema.errors import ErrorCode
+from api_schema.jobs import InputInfo
 from service.disk import Quota, private_dir, private_file
 from service.errors import ApiError
 
@@ -84,6 +85,19 @@ class ProbeResult:
     height: int
     fps: float | None
     codec: str | None
+
+    def input_info(self, filename: str, size_bytes: int) -> InputInfo:
+        """The job record's ``input`` for this probed upload."""
+        return InputInfo(
+            filename=filename,
+            size_bytes=size_bytes,
+            kind=self.kind,
+            frames=self.frames,
+            width=self.width,
+            height=self.height,
+            fps=self.fps,
+            codec=self.codec,
+        )
 
 
 def _looks_like_video(head: bytes) -> bool:

@@ -141,6 +141,37 @@ def test_record_hash_round_trip() -> None:
     assert back.stage == "coarse" and back.started_at is None and back.batch == "b"
 
 
+def test_batch_record_hash_roundtrip() -> None:
+    from api_schema.batches import BatchItemRecord, BatchRecord, BatchState
+
+    rec = BatchRecord(
+        id=new_job_id(),
+        owner="alice",
+        state=BatchState.running,
+        layout="synth",
+        vary={"dynamic.skinning": ["lbs", "dqs"]},
+        options={"preset": "preview"},
+        items=[BatchItemRecord(item="bend", variant={"dynamic.skinning": "lbs"}, job_id="j1")],
+        created_at=T,
+        cancel_requested=True,
+        aggregate={"n": 2},
+        error=ErrorBody(code="x", message="y"),
+        aggregate_runs=1,
+        aggregate_claimed_at=3.25,
+    )
+    raw = rec.to_hash()
+    assert all(isinstance(v, str) for v in raw.values())
+    assert raw["state"] == "running" and raw["cancel_requested"] == "1"
+    assert raw["finished_at"] == "" and json.loads(raw["vary"]) == {
+        "dynamic.skinning": ["lbs", "dqs"]
+    }
+    assert BatchRecord.from_hash(raw) == rec
+    # an empty JSON field reads back as the field's default
+    raw.update({"items": "", "report": ""})
+    back = BatchRecord.from_hash(raw)
+    assert back.items == [] and back.report is None
+
+
 def test_ids() -> None:
     a = new_job_id(1_700_000_000.0)
     b = new_job_id(1_700_000_000.001)

@@ -59,7 +59,8 @@ strain_off (dynamic.w_strain=0), depth10 (a weak per-vertex depth-motion prior,
 w_depth = 10), depth_mean_off (no depth anchor, w_depth_mean = 0), rest_depth (learn the
 rest depth along the reference rays), arap5 (w_arap = 5), relift (re-seeded tracks lifted
 through the current motion), robust (Cauchy ARAP and strain at scale 0.3), volume_off (no
-volume preservation, w_volume = 0), lr1e-3 (the
+volume preservation, w_volume = 0), strain_ball / strain_ball6 (the strain averaged
+over rest-space balls of 0.3 / 0.6 object radii, dynamic.strain_radius), lr1e-3 (the
 learning rate before the preview's 2e-3), before_tracks (the preview preset
 as it was before the track loss: no tracks, no strain, no anchor, depth prior 30, w_ref
 5000, w_arap 5), lbs, dqs, euclidean, arap_off, nc_off (Table 2 of the paper), depth_off
@@ -114,6 +115,9 @@ VARIANTS: dict[str, list[str]] = {
     "robust": ["dynamic.rigidity_robust=0.3"],  # Cauchy ARAP and strain
     "lr1e-3": ["dynamic.lr=1e-3"],  # the preview's learning rate before 2026-12-17 (session 5)
     "volume_off": ["dynamic.w_volume=0"],  # no volume preservation (the preview before 2026-12-21)
+    # strain averaged over rest-space balls of 0.3 / 0.6 object radii (a bend's sides cancel)
+    "strain_ball": ["dynamic.strain_radius=0.3"],
+    "strain_ball6": ["dynamic.strain_radius=0.6"],
 }
 DEFAULT_VARIANTS = ("default", "tracks_off")
 QUICK = ["dynamic.steps=60", "refine.steps=60", "coarse.target_faces=1500"]

@@ -439,6 +439,15 @@ class DynamicConfig(_SdsSettings):
         "mesh's edge lengths (0 = off, paper preset 0); pushes foreshortening towards "
         "turning, not shrinking",
     )
+    strain_radius: float = Field(
+        0.0,
+        ge=0,
+        le=4,
+        description="0: w_strain charges each edge's strain (per-edge); > 0: it charges the "
+        "signed strain averaged over a rest-space ball of this radius in object radii "
+        "(pipeline.losses.tracks.ball_strain), so a bend's stretch and compression on the "
+        "two sides of a part cancel while a squeeze still costs",
+    )
     w_volume: float = Field(
         300.0,
         ge=0,

@@ -19,12 +19,21 @@ independent of the number of tracks.
 **Strain.** Mean over edges and frames of ((‖e'‖ − ‖e‖) / ‖e‖)², the relative change of
 each mesh edge's length: dimensionless, 0 for any rigid motion, independent of the mesh
 resolution.
+
+**Ball-averaged strain** (``ball_strain``): the signed relative change of the edges at
+each vertex (their mean), averaged over the vertices within a rest-space ball around it,
+then squared. A bend stretches the outer side of a part and compresses the inner one;
+a ball as wide as the part holds both, and their strains cancel, so bending costs little.
+A squeeze shortens the edges on both sides, which does not cancel. The per-edge strain
+charges both alike.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from jaxtyping import Bool, Float, Int
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 from pipeline.losses.arap import cauchy
@@ -99,3 +108,43 @@ def edge_strain(
     length = torch.sqrt((e * e).sum(-1) + 1e-18)
     rel = (length - rest_len[None]) / rest_len.clamp_min(1e-12)[None]
     return cauchy(rel * rel, robust).mean()
+
+
+def ball_average(rest_verts: Float[Tensor, "V 3"], radius: float) -> Float[Tensor, "V V"]:
+    """The row-normalised (sparse) matrix that averages a per-vertex value over the
+    vertices within ``radius`` of each vertex at rest (each row includes the vertex)."""
+    if radius <= 0:
+        raise LossError(f"radius must be > 0, got {radius}")
+    pts = rest_verts.detach().cpu().double().numpy()
+    pairs = cKDTree(pts).query_pairs(radius, output_type="ndarray")
+    n = pts.shape[0]
+    rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
+    cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
+    count = np.bincount(rows, minlength=n).astype(np.float64)
+    vals = 1.0 / count[rows]
+    idx = torch.as_tensor(np.stack([rows, cols]), dtype=torch.long)
+    mat = torch.sparse_coo_tensor(
+        idx, torch.as_tensor(vals, dtype=rest_verts.dtype), (n, n), check_invariants=True
+    )
+    return mat.coalesce().to(rest_verts.device)
+
+
+def ball_strain(
+    verts: Float[Tensor, "F V 3"],
+    edges: Int[Tensor, "E 2"],
+    rest_len: Float[Tensor, " E"],
+    average: Float[Tensor, "V V"],
+    robust: float = 0.0,
+) -> Tensor:
+    """Mean over frames and vertices of the squared ball-averaged signed strain (see
+    module); ``average`` from ``ball_average``; ``robust`` as in ``edge_strain``."""
+    n_frames, n_verts = verts.shape[0], verts.shape[1]
+    e = verts[:, edges[:, 0]] - verts[:, edges[:, 1]]
+    length = torch.sqrt((e * e).sum(-1) + 1e-18)
+    rel = (length - rest_len[None]) / rest_len.clamp_min(1e-12)[None]  # [F, E]
+    ends = torch.cat([edges[:, 0], edges[:, 1]])
+    per_vertex = rel.new_zeros(n_frames, n_verts).index_add_(1, ends, torch.cat([rel, rel], 1))
+    degree = torch.bincount(ends, minlength=n_verts).clamp_min(1).to(rel.dtype)
+    per_vertex = per_vertex / degree[None]
+    ball = torch.sparse.mm(average, per_vertex.T).T  # [F, V]
+    return cauchy(ball * ball, robust).mean()

@@ -17,7 +17,14 @@ from pipeline.deform.skinning import SkinnedVertices
 from pipeline.losses.arap import arap_energy
 from pipeline.losses.image import mask_l2, rgb_l2
 from pipeline.losses.mesh_reg import normal_consistency
-from pipeline.losses.tracks import depth_visible, edge_strain, surface_points, track_loss
+from pipeline.losses.tracks import (
+    ball_average,
+    ball_strain,
+    depth_visible,
+    edge_strain,
+    surface_points,
+    track_loss,
+)
 from pipeline.losses.volume import rest_volumes, segment_volumes, volume_change, volume_segments
 from pipeline.render import render
 from pipeline.stages.artifacts import PreprocessResult
@@ -155,6 +162,9 @@ class Objective:
         self.viewmat = torch.as_tensor(self.camera.viewmat, dtype=torch.float32, device=device)
         self.K = torch.as_tensor(self.camera.K, dtype=torch.float32, device=device)
         self.tracks: TrackTargets | None = None
+        self.strain_ball: Tensor | None = None
+        if cfg.w_strain > 0 and cfg.strain_radius > 0:
+            self.strain_ball = ball_average(rest.verts, cfg.strain_radius * self.radius)
         if cfg.w_volume > 0:
             n = cfg.volume_segments
             self.volume_labels = volume_segments(rest.verts, rest.faces, n)
@@ -233,7 +243,12 @@ class Objective:
             total = total + cfg.w_track * terms["track"]
         if cfg.w_strain > 0:
             rest_len = rest.rest_edge_lengths(rest_v)
-            terms["strain"] = edge_strain(sk.verts, rest.edges, rest_len, cfg.rigidity_robust)
+            if self.strain_ball is not None:
+                terms["strain"] = ball_strain(
+                    sk.verts, rest.edges, rest_len, self.strain_ball, cfg.rigidity_robust
+                )
+            else:
+                terms["strain"] = edge_strain(sk.verts, rest.edges, rest_len, cfg.rigidity_robust)
             total = total + cfg.w_strain * terms["strain"]
         if cfg.w_volume > 0:
             v0 = self.rest_volumes

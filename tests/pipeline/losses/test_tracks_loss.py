@@ -6,11 +6,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from pipeline.conventions import reference_camera
 from pipeline.conventions.cameras import project_points
 from pipeline.losses.tracks import (
+    ball_average,
+    ball_strain,
     depth_visible,
     edge_strain,
     huber,
@@ -132,3 +135,71 @@ def test_strain_is_zero_for_rigid_motion_and_analytic_for_scaling():
     assert float(edge_strain(moved, edges, rest_len)) < 1e-20
     scaled = (v * 1.2)[None]
     assert math.isclose(float(edge_strain(scaled, edges, rest_len)), 0.04, rel_tol=1e-9)
+
+
+def _tube(rings: int = 41, around: int = 16, radius: float = 0.1, length: float = 1.0):
+    """A open tube along y (rings x around vertices) and its axial and ring edges."""
+    y = torch.linspace(-length / 2, length / 2, rings, dtype=torch.float64)
+    a = torch.arange(around, dtype=torch.float64) * (2 * math.pi / around)
+    yy, aa = torch.meshgrid(y, a, indexing="ij")
+    v = torch.stack([radius * torch.cos(aa), yy, radius * torch.sin(aa)], -1).reshape(-1, 3)
+    idx = torch.arange(rings * around).reshape(rings, around)
+    axial = torch.stack([idx[:-1].reshape(-1), idx[1:].reshape(-1)], 1)
+    ring = torch.stack([idx.reshape(-1), idx.roll(-1, 1).reshape(-1)], 1)
+    return v, torch.cat([axial, ring])
+
+
+def _bent(v: torch.Tensor, bend_radius: float) -> torch.Tensor:
+    """The tube bent in the x-y plane about a circle of ``bend_radius`` (its axis keeps its
+    length; the side at +x is compressed, the side at -x stretched)."""
+    x, y, z = v.unbind(-1)
+    phi = y / bend_radius
+    r = bend_radius - x
+    return torch.stack([bend_radius - r * torch.cos(phi), r * torch.sin(phi), z], -1)
+
+
+def test_ball_strain_zero_for_rigid_analytic_for_scaling_and_cheap_for_a_bend():
+    v, edges = _tube()
+    rest_len = (v[edges[:, 0]] - v[edges[:, 1]]).norm(dim=-1)
+    avg = ball_average(v, 0.25)
+    c, s = math.cos(0.7), math.sin(0.7)
+    R = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    rigid = (v @ R.T + torch.tensor([0.3, -1.0, 2.0], dtype=torch.float64))[None]
+    assert float(ball_strain(rigid, edges, rest_len, avg)) < 1e-20
+    # a uniform scale: every edge +20 %, every average +20 %: 0.2^2
+    scaled = (v * 1.2)[None]
+    assert math.isclose(float(ball_strain(scaled, edges, rest_len, avg)), 0.04, rel_tol=1e-9)
+    # a 90-degree bend (bend radius 1/(pi/2)) against a sideways squeeze of the same
+    # per-edge cost: the per-edge strain charges them alike, the ball average the bend
+    # far less (its stretch and compression cancel), the squeeze nearly as much
+    bent = _bent(v, 2.0 / math.pi)[None]
+    e_bend = float(edge_strain(bent, edges, rest_len))
+    for k in np.linspace(0.6, 1.0, 4001):
+        sq = (v * torch.tensor([k, 1.0, k], dtype=torch.float64))[None]
+        if float(edge_strain(sq, edges, rest_len)) <= e_bend:
+            break
+    e_sq = float(edge_strain(sq, edges, rest_len))
+    assert e_sq == pytest.approx(e_bend, rel=0.01)
+    b_bend = float(ball_strain(bent, edges, rest_len, avg))
+    b_sq = float(ball_strain(sq, edges, rest_len, avg))
+    assert b_bend < 0.1 * e_bend, (b_bend, e_bend)
+    assert b_sq > 0.3 * e_sq, (b_sq, e_sq)
+    assert b_bend < 0.15 * b_sq
+
+
+def test_ball_average_rows_and_ball_strain_gradient():
+    v, edges = _tube(rings=9, around=6)
+    rest_len = (v[edges[:, 0]] - v[edges[:, 1]]).norm(dim=-1)
+    avg = ball_average(v, 0.15)
+    dense = avg.to_dense()
+    d = torch.cdist(v, v)
+    assert torch.allclose(dense.sum(1), torch.ones(len(v), dtype=torch.float64))
+    assert bool(((dense > 0) == (d < 0.15)).all())
+    with pytest.raises(Exception, match="radius"):
+        ball_average(v, 0.0)
+    g = torch.Generator().manual_seed(1)
+    x = (v + 0.01 * torch.randn(v.shape, generator=g, dtype=torch.float64))[None]
+    x.requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda p: ball_strain(p, edges, rest_len, avg), (x,), eps=1e-6, atol=1e-7
+    )

@@ -357,11 +357,35 @@ def test_rest_depth_scale_scales_the_relief_along_the_rays_and_keeps_frame_0(don
     assert rest.depth_log_scale.grad is not None and torch.isfinite(rest.depth_log_scale.grad)
 
 
+def _node_field(rest, scale: float, ang: float) -> torch.nn.Module:
+    """A stand-in for Ψ: every node turned by ``ang`` about the vertical axis through the
+    origin and scaled by ``scale`` about it (node k moves by (scale R - I) p_k), at every
+    time."""
+    from pipeline.deform.transforms import NodeTransforms
+
+    nodes = rest.graph.node_positions
+    n = nodes.shape[0]
+    c, s_ = np.cos(ang), np.sin(ang)
+    R = torch.tensor([[c, 0.0, s_], [0.0, 1.0, 0.0], [-s_, 0.0, c]], dtype=torch.float32)
+    q = torch.tensor([np.cos(ang / 2), 0.0, np.sin(ang / 2), 0.0], dtype=torch.float32)
+
+    class Field(torch.nn.Module):
+        def forward(self, p, tau):
+            t = tau.shape[0]
+            return NodeTransforms(
+                quat_wxyz=q.expand(t, n, 4),
+                S=(scale * torch.eye(3)).expand(t, n, 3, 3),
+                t=(scale * nodes @ R.T - nodes).expand(t, n, 3),
+                eta=torch.full((t, n), 0.5),
+            )
+
+    return Field()
+
+
 def test_volume_term_is_zero_for_a_turn_and_charges_a_squeeze(done_job):
     """``w_volume``: the objective's volume term is the mean squared relative volume change
     of the skinned mesh. Here Ψ's output is replaced by a rigid turn of every node (0 up to
     rounding) and by a sideways squeeze of the vertices ((1 - c)^2 on the one segment)."""
-    from pipeline.deform.transforms import NodeTransforms
     from pipeline.stages.dynamic_objective import Objective
 
     job, _ = done_job
@@ -372,26 +396,7 @@ def test_volume_term_is_zero_for_a_turn_and_charges_a_squeeze(done_job):
     rest = dynamic.RestModel(ref, graph, cfg, torch.device("cpu"))
     obj = Objective(rest, pre, cfg, torch.device("cpu"))
     assert obj.rest_volumes.shape == (1,) and float(obj.rest_volumes[0]) > 0
-    nodes = rest.graph.node_positions
-    n = nodes.shape[0]
-    ang = 0.6  # about the vertical axis through the origin: node k moves by (R - I) p_k
-    R = torch.tensor(
-        [[np.cos(ang), 0.0, np.sin(ang)], [0.0, 1.0, 0.0], [-np.sin(ang), 0.0, np.cos(ang)]],
-        dtype=torch.float32,
-    )
-    q = torch.tensor([np.cos(ang / 2), 0.0, np.sin(ang / 2), 0.0], dtype=torch.float32)
-
-    class Turn(torch.nn.Module):
-        def forward(self, p, tau):
-            t = tau.shape[0]
-            return NodeTransforms(
-                quat_wxyz=q.expand(t, n, 4),
-                S=torch.eye(3).expand(t, n, 3, 3),
-                t=(nodes @ R.T - nodes).expand(t, n, 3),
-                eta=torch.full((t, n), 0.5),
-            )
-
-    _, terms, _ = obj(Turn(), np.array([0, 1]))
+    _, terms, _ = obj(_node_field(rest, 1.0, 0.6), np.array([0, 1]))
     assert float(terms["volume"]) < 1e-8
     from pipeline.losses.volume import volume_change
 
@@ -399,6 +404,34 @@ def test_volume_term_is_zero_for_a_turn_and_charges_a_squeeze(done_job):
     squeezed = rest.verts * torch.tensor([c, 1.0, 1.0])
     got = float(volume_change(squeezed[None], rest.faces, obj.volume_labels, obj.rest_volumes))
     assert got == pytest.approx((1 - c) ** 2, rel=1e-4)
+
+
+def test_ball_strain_setting_reaches_the_objective(done_job):
+    """``dynamic.strain_radius`` > 0: the objective's strain term is ``ball_strain`` over
+    balls of that many object radii: 0 for a rigid turn of every node, ``ball_strain`` of
+    the skinned vertices for a scale of the nodes."""
+    from pipeline.losses.tracks import ball_average, ball_strain
+    from pipeline.stages.dynamic_objective import Objective
+
+    job, _ = done_job
+    ref = load_refine(job / "refine")
+    pre = load_preprocess(job / "preprocess")
+    graph = load_graph(job / "dynamic" / "graph.npz")
+    cfg = _cfg("dynamic.w_strain=1000", "dynamic.strain_radius=0.3", "dynamic.tracks=false")
+    rest = dynamic.RestModel(ref, graph, cfg.dynamic, torch.device("cpu"))
+    obj = Objective(rest, pre, cfg.dynamic, torch.device("cpu"))
+    assert obj.strain_ball is not None
+    want = ball_average(rest.verts, 0.3 * obj.radius).to_dense()
+    assert torch.allclose(obj.strain_ball.to_dense(), want)
+    _, terms, _ = obj(_node_field(rest, 1.0, 0.6), np.array([0, 1]))
+    assert float(terms["strain"]) < 1e-8
+    _, terms, _ = obj(_node_field(rest, 1.1, 0.0), np.array([0, 1]))
+    sk, _ = rest.deform(_node_field(rest, 1.1, 0.0), obj.times[:2])
+    direct = ball_strain(sk.verts, rest.edges, rest.rest_edge_len, obj.strain_ball)
+    assert float(terms["strain"]) == pytest.approx(float(direct), rel=1e-5)
+    # the nodes scale by 1.1; the skinned vertices by about that (DQS's half of the hybrid
+    # blend carries no scale): a strain near, not at, 0.1^2
+    assert 0.005 < float(terms["strain"]) < 0.0105
 
 
 def test_layer_configs_are_filled_from_the_dynamic_section_by_name():

@@ -12,16 +12,18 @@ from __future__ import annotations
 
 import itertools
 import json
+import time
 from datetime import datetime
 from enum import Enum
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, field_validator
 
+from api_schema.chain import aggregate_rq_id
 from api_schema.errors import ErrorBody
 from api_schema.jobs import JobOptions, JobState, SettingValue
 from api_schema.settings import SettingError, resolve_setting_key
-from api_schema.store import decode_hash, encode_hash
+from api_schema.store import Keys, decode_hash, encode_hash
 
 MAX_VARY_KEYS = 8
 MAX_VARY_VALUES = 64
@@ -332,6 +334,22 @@ redis.call('HSET', KEYS[2], 'aggregate_claimed_at', ARGV[3])
 return id
 """
 MAX_AGGREGATE_TRIES = 5
+
+
+def aggregate_claim_args(keys: Keys, batch_id: str, expected: str = "") -> tuple[Any, ...]:
+    """``EVAL`` arguments of ``AGGREGATE_CLAIM_LUA`` for ``batch_id`` now (for the sync
+    and the async client alike: ``r.eval(*aggregate_claim_args(...))``)."""
+    return (
+        AGGREGATE_CLAIM_LUA,
+        3,
+        keys.batch_aggregate(batch_id),
+        keys.batch(batch_id),
+        keys.batch_active(batch_id),
+        expected,
+        aggregate_rq_id(batch_id, 0)[:-1],
+        f"{time.time():.3f}",
+    )
+
 
 # Commit an aggregate run's report, once: refused (false) when the batch is gone or has a
 # report. Sets the report fields, counts the run, ends the batch (``completed``, or

@@ -41,6 +41,21 @@ def batch_queue_name(queue: str) -> str:
 
 AGGREGATE_TASK = "worker.batches.aggregate"
 AGGREGATE_TIMEOUT_S = 1800
+RESULT_TTL_S = 7 * 24 * 3600  # RQ keeps a finished or failed job's record this long
+
+
+def aggregate_call(batch_id: str, rq_id: str) -> dict[str, Any]:
+    """``Queue.enqueue_call`` keywords of a batch's claimed aggregate run ``rq_id``
+    (the API's maintenance loop and the worker that ends the last item both enqueue it)."""
+    return {
+        "func": AGGREGATE_TASK,
+        "args": (batch_id,),
+        "timeout": AGGREGATE_TIMEOUT_S,
+        "result_ttl": RESULT_TTL_S,
+        "failure_ttl": RESULT_TTL_S,
+        "description": f"dm4d batch {batch_id} aggregate",
+        "job_id": rq_id,
+    }
 
 
 def aggregate_rq_id(batch_id: str, attempt: int) -> str:

@@ -13,14 +13,13 @@ from typing import Any
 from fastapi.concurrency import run_in_threadpool
 
 from api_schema.batches import (
-    AGGREGATE_CLAIM_LUA,
     MAX_AGGREGATE_TRIES,
     BatchRecord,
     BatchState,
     BatchStatusEvent,
+    aggregate_claim_args,
     encode_batch_event,
 )
-from api_schema.chain import aggregate_rq_id
 from api_schema.errors import ErrorBody, ErrorCode
 from api_schema.store import EVENTS_MAXLEN, utcnow
 from service import queueing
@@ -39,17 +38,8 @@ async def get_batch(st: AppState, batch_id: str) -> BatchRecord | None:
 async def trigger(st: AppState, batch_id: str, expected: str = "") -> str | None:
     """Claim and enqueue the batch's next aggregate run; its RQ id, or None when the claim
     is refused (items still active, a report exists, another run holds the guard)."""
-    k = st.store.keys
-    res = await st.store.r.eval(  # type: ignore[misc]
-        AGGREGATE_CLAIM_LUA,
-        3,
-        k.batch_aggregate(batch_id),
-        k.batch(batch_id),
-        k.batch_active(batch_id),
-        expected,
-        aggregate_rq_id(batch_id, 0)[:-1],
-        f"{time.time():.3f}",
-    )
+    args = aggregate_claim_args(st.store.keys, batch_id, expected)
+    res = await st.store.r.eval(*args)  # type: ignore[misc]
     if not res:
         return None
     rq_id = str(res)

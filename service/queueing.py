@@ -22,10 +22,10 @@ from rq.serializers import JSONSerializer
 
 from api_schema import WorkerPublic
 from api_schema.chain import (
-    AGGREGATE_TASK,
-    AGGREGATE_TIMEOUT_S,
     CAPABILITIES,
+    RESULT_TTL_S,
     Capability,
+    aggregate_call,
     batch_queue_name,
     job_id_of,
     model_queue_name,
@@ -39,7 +39,6 @@ log = logging.getLogger(__name__)
 
 TASK = "worker.tasks.run_stage"
 FAILURE_CALLBACK = "worker.tasks.on_stage_failure"
-RESULT_TTL_S = 7 * 24 * 3600
 
 
 def stage_retry(settings: ServiceSettings) -> Retry:
@@ -197,15 +196,7 @@ def enqueue_aggregate(
 ) -> None:
     """Enqueue a batch's aggregate run (``worker.batches.aggregate``) under ``rq_id`` on
     the cpu batch queue; the caller won its claim (``AGGREGATE_CLAIM_LUA``)."""
-    _queue(conn, settings, "cpu", batch=True).enqueue_call(
-        AGGREGATE_TASK,
-        args=(batch_id,),
-        timeout=AGGREGATE_TIMEOUT_S,
-        result_ttl=RESULT_TTL_S,
-        failure_ttl=RESULT_TTL_S,
-        description=f"dm4d batch {batch_id} aggregate",
-        job_id=rq_id,
-    )
+    _queue(conn, settings, "cpu", batch=True).enqueue_call(**aggregate_call(batch_id, rq_id))
 
 
 def rq_status(conn: redis.Redis, rq_id: str) -> str | None:

@@ -21,7 +21,6 @@ import importlib
 import json
 import logging
 import shutil
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -31,19 +30,17 @@ from rq import Queue
 from rq.serializers import JSONSerializer
 
 from api_schema.batches import (
-    AGGREGATE_CLAIM_LUA,
     AGGREGATE_COMMIT_LUA,
     BatchRecord,
     BatchState,
     BatchStatusEvent,
+    aggregate_claim_args,
     encode_batch_event,
     summarize,
 )
 from api_schema.blobstore import BlobStore, check_key
 from api_schema.chain import (
-    AGGREGATE_TASK,
-    AGGREGATE_TIMEOUT_S,
-    aggregate_rq_id,
+    aggregate_call,
     batch_queue_name,
     queue_name,
 )
@@ -53,7 +50,6 @@ from worker.settings import WorkerSettings
 from worker.store import WorkerStore, store_for
 
 log = logging.getLogger(__name__)
-RESULT_TTL_S = 7 * 24 * 3600
 METRICS_FILE = "evaluate/metrics.json"
 REPORT_FILES = {"json": "report.json", "html": "report.html", "csv": "report.csv"}
 
@@ -71,17 +67,7 @@ def get_batch(store: WorkerStore, batch_id: str) -> BatchRecord | None:
 
 def claim(store: WorkerStore, batch_id: str, expected: str = "") -> str | None:
     """Win the batch's next aggregate run (``AGGREGATE_CLAIM_LUA``); its RQ id or None."""
-    k = store.keys
-    res = store.r.eval(
-        AGGREGATE_CLAIM_LUA,
-        3,
-        k.batch_aggregate(batch_id),
-        k.batch(batch_id),
-        k.batch_active(batch_id),
-        expected,
-        aggregate_rq_id(batch_id, 0)[:-1],
-        f"{time.time():.3f}",
-    )
+    res = store.r.eval(*aggregate_claim_args(store.keys, batch_id, expected))
     return str(res) if res else None
 
 
@@ -94,15 +80,7 @@ def enqueue_aggregate(
         connection=conn,
         serializer=JSONSerializer,
     )
-    q.enqueue_call(
-        AGGREGATE_TASK,
-        args=(batch_id,),
-        timeout=AGGREGATE_TIMEOUT_S,
-        result_ttl=RESULT_TTL_S,
-        failure_ttl=RESULT_TTL_S,
-        description=f"dm4d batch {batch_id} aggregate",
-        job_id=rq_id,
-    )
+    q.enqueue_call(**aggregate_call(batch_id, rq_id))
 
 
 def after_item_terminal(

@@ -135,6 +135,32 @@ def test_spec_resolves_bare_set_names_and_checks_every_variant() -> None:
     assert spec["vary"] == {}
 
 
+def _start_eval(
+    tmp_path: Path, videos: dict[str, Path], args: list[str], env: dict[str, str] | None = None
+) -> tuple[subprocess.Popen[str], str]:
+    """``dm4d eval`` on a one-video folder dataset with ``args`` (and ``--timeout 100``),
+    started in the background; the process and the batch id from its first line
+    ("batch <id>: N items (videos dataset)")."""
+    ds = tmp_path / "vids"
+    ds.mkdir()
+    (ds / "clip.mp4").write_bytes(videos["good"].read_bytes())
+    full = {k: v for k, v in os.environ.items() if k not in ("DM4D_SERVER", "DM4D_API_KEY")}
+    proc = subprocess.Popen(
+        [*DM4D, "eval", str(ds), *args, "--timeout", "100"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=full | (env or {}),
+        cwd=tmp_path,
+    )
+    assert proc.stdout is not None
+    first = proc.stdout.readline()
+    if not first.startswith("batch "):
+        proc.kill()
+        pytest.fail(first + (proc.stderr.read() if proc.stderr else ""))
+    return proc, first.split()[1].rstrip(":")
+
+
 @pytest.mark.parametrize(
     ("vary", "sets", "message"),
     [
@@ -425,24 +451,11 @@ def test_ctrl_c_cancels_the_batch_and_exits_130(
     batch_stack: Stack, tmp_path: Path, videos: dict[str, Path]
 ) -> None:
     batch_stack.start_worker(DM4D_STUB_STEP_S="0.5", DM4D_STUB_STEPS="40")
-    ds = tmp_path / "vids"
-    ds.mkdir()
-    (ds / "clip.mp4").write_bytes(videos["good"].read_bytes())
-    env = {k: v for k, v in os.environ.items() if k not in ("DM4D_SERVER", "DM4D_API_KEY")}
-    proc = subprocess.Popen(
-        [*DM4D, "eval", str(ds), "--server", batch_stack.api.url, "--api-key", ALICE,
-         "--vary", "seed=1,2,3", "--timeout", "100"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-        cwd=tmp_path,
+    proc, bid = _start_eval(
+        tmp_path, videos, ["--server", batch_stack.api.url, "--api-key", ALICE,
+                           "--vary", "seed=1,2,3"],
     )  # fmt: skip
     try:
-        assert proc.stdout is not None
-        first = proc.stdout.readline()  # "batch <id>: 3 items (videos dataset)"
-        assert first.startswith("batch "), first + (proc.stderr.read() if proc.stderr else "")
-        bid = first.split()[1].rstrip(":")
         with batch_stack.client() as c:
             deadline = time.monotonic() + 60
             while c.get(f"/v1/batches/{bid}").json()["counts"].get("running", 0) == 0:
@@ -473,25 +486,12 @@ def test_ctrl_c_on_the_embedded_service_cancels_and_leaves_nothing_running(
 ) -> None:
     from dm4d_stub_runner import SPEC as STUB
 
-    ds = tmp_path / "vids"
-    ds.mkdir()
-    (ds / "clip.mp4").write_bytes(videos["good"].read_bytes())
     data = tmp_path / "svc"
-    env = {k: v for k, v in os.environ.items() if k not in ("DM4D_SERVER", "DM4D_API_KEY")}
-    env |= {"DM4D_STAGE_RUNNER": STUB, "DM4D_STUB_STEP_S": "0.5", "DM4D_STUB_STEPS": "40"}
-    proc = subprocess.Popen(
-        [*DM4D, "eval", str(ds), "--vary", "seed=1,2", "--data-dir", str(data),
-         "--timeout", "100"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-        cwd=tmp_path,
+    proc, _ = _start_eval(
+        tmp_path, videos, ["--vary", "seed=1,2", "--data-dir", str(data)],
+        {"DM4D_STAGE_RUNNER": STUB, "DM4D_STUB_STEP_S": "0.5", "DM4D_STUB_STEPS": "40"},
     )  # fmt: skip
     try:
-        assert proc.stdout is not None
-        first = proc.stdout.readline()
-        assert first.startswith("batch "), first + (proc.stderr.read() if proc.stderr else "")
         assert service_processes(data)  # the embedded service runs
         time.sleep(2)
         proc.send_signal(signal.SIGINT)

@@ -54,7 +54,10 @@ Targets (preview preset, 256²), printed as met / NOT met after the table; the e
   ``--compare rows.json`` prints it again for rows written earlier, without running.
 
 Variants: default (the preview preset: hybrid skinning, heat geodesics, ARAP + normal
-consistency, track loss, edge strain, depth anchor), tracks_off (dynamic.tracks=false),
+consistency, track loss, edge strain, depth anchor, node rotations about the mesh centre),
+pivot_node (each node's rotation about the node itself, the default before 2026-12-22,
+dynamic.rotation_pivot=node), mask_coarse (an extra mask L2 on alpha and mask blurred at
+2, 4, 8 px, dynamic.w_mask_coarse=500), tracks_off (dynamic.tracks=false),
 strain_off (dynamic.w_strain=0), depth10 (a weak per-vertex depth-motion prior,
 w_depth = 10), depth_mean_off (no depth anchor, w_depth_mean = 0), rest_depth (learn the
 rest depth along the reference rays), arap5 (w_arap = 5), relift (re-seeded tracks lifted
@@ -118,6 +121,8 @@ VARIANTS: dict[str, list[str]] = {
     # strain averaged over rest-space balls of 0.3 / 0.6 object radii (a bend's sides cancel)
     "strain_ball": ["dynamic.strain_radius=0.3"],
     "strain_ball6": ["dynamic.strain_radius=0.6"],
+    "mask_coarse": ["dynamic.w_mask_coarse=500"],  # pooled-mask L2 over 3 halvings
+    "pivot_node": ["dynamic.rotation_pivot=node"],  # the default before 2026-12-22 (session 12)
 }
 DEFAULT_VARIANTS = ("default", "tracks_off")
 QUICK = ["dynamic.steps=60", "refine.steps=60", "coarse.target_faces=1500"]

@@ -353,6 +353,20 @@ class DynamicConfig(_SdsSettings):
         "and rigidity, not the colours of sides the reference never saw, decide a turn)",
     )
     w_mask: float = Field(500.0, ge=0, description="reference mask L2 weight (paper 500)")
+    w_mask_coarse: float = Field(
+        0.0,
+        ge=0,
+        description="weight of the mask L2 on alpha and mask blurred by Gaussians of 2, 4, .. "
+        "2^mask_levels px (pipeline.losses.image.mask_blur_l2; not in the paper; 0 = off): "
+        "a silhouette a few pixels off its target is pulled towards it",
+    )
+    mask_levels: int = Field(
+        3,
+        ge=1,
+        le=6,
+        description="blur levels of the coarse mask term (σ = 2^l px at 256 px, "
+        "scaled with the render size)",
+    )
     arap: bool = Field(True, description="use the ARAP term (ablation switch)")
     w_arap: float = Field(
         50.0,
@@ -438,6 +452,14 @@ class DynamicConfig(_SdsSettings):
         description="weight of an edge-strain penalty: mean squared relative change of the "
         "mesh's edge lengths (0 = off, paper preset 0); pushes foreshortening towards "
         "turning, not shrinking",
+    )
+    rotation_pivot: Literal["centre", "node"] = Field(
+        "centre",
+        description="what each node's rotation turns: centre = the node about the rest "
+        "mesh's centre as well (the paper's F_p v + t_p about the origin, with the origin at "
+        "the mesh's centre), so a part turning rigidly is one rotation and one translation "
+        "shared by its nodes; node = each node only about itself (a node moves only by its "
+        "translation; slower to learn turns, docs/tracks.md session 12)",
     )
     strain_radius: float = Field(
         0.0,

@@ -37,6 +37,8 @@ def test_variants_and_scenes(bench):
     assert bench.VARIANTS["tracks_off"] == ["dynamic.tracks=false"]
     assert bench.VARIANTS["strain_off"] == ["dynamic.w_strain=0"]
     assert bench.VARIANTS["strain_ball"] == ["dynamic.strain_radius=0.3"]
+    assert bench.VARIANTS["pivot_node"] == ["dynamic.rotation_pivot=node"]
+    assert bench.VARIANTS["mask_coarse"] == ["dynamic.w_mask_coarse=500"]
     for old in ("lbs", "dqs", "euclidean", "arap_off", "nc_off", "depth_off"):
         assert old in bench.VARIANTS
     assert bench.SCENES == ("bend", "limb", "twist", "touching", "swing", "turn", "htwist")

@@ -25,7 +25,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor, nn
 
-from pipeline.conventions.rotations import quat_normalize
+from pipeline.conventions.rotations import quat_normalize, quat_rotate
 from pipeline.deform.errors import DeformError
 from pipeline.deform.transforms import NodeTransforms, symmetric_from_6
 
@@ -38,6 +38,10 @@ class DeformNetConfig:
     skips: hidden layers (0-based) whose input is concatenated with the encoded input.
     pos_freqs, time_freqs: positional-encoding octaves for p and τ (0 = raw input only).
     eta_bias_init: initial logit of η (η = sigmoid(eta_bias_init) at step 0).
+    pivot: None = each node's rotation turns space about the node (its translation head is
+      its whole motion); a point c = the rotation turns the node about c as well, t becoming
+      t_head + (R − I)(p − c): the paper's F_p v + t_p about an origin at c, so a part that
+      turns rigidly is one rotation and one translation shared by its nodes.
     """
 
     width: int = 256
@@ -46,6 +50,7 @@ class DeformNetConfig:
     pos_freqs: int = 8
     time_freqs: int = 6
     eta_bias_init: float = 0.0
+    pivot: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.width < 1 or self.depth < 1:
@@ -60,6 +65,10 @@ class DeformNetConfig:
             raise DeformError(
                 f"DeformNetConfig.eta_bias_init must be finite, got {self.eta_bias_init}"
             )
+        if self.pivot is not None and (
+            len(self.pivot) != 3 or not all(math.isfinite(float(c)) for c in self.pivot)
+        ):
+            raise DeformError(f"DeformNetConfig.pivot must be 3 finite numbers, got {self.pivot}")
 
     def to_dict(self) -> dict:
         return {
@@ -69,12 +78,15 @@ class DeformNetConfig:
             "pos_freqs": self.pos_freqs,
             "time_freqs": self.time_freqs,
             "eta_bias_init": self.eta_bias_init,
+            "pivot": None if self.pivot is None else [float(c) for c in self.pivot],
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> DeformNetConfig:
         d = dict(d)
         d["skips"] = tuple(d.get("skips", (4,)))
+        if d.get("pivot") is not None:
+            d["pivot"] = tuple(float(c) for c in d["pivot"])
         return cls(**d)
 
 
@@ -148,6 +160,9 @@ class DeformationNetwork(nn.Module):
         eye = torch.eye(3, dtype=h.dtype, device=h.device)
         S = eye + symmetric_from_6(self.head_strain(h))
         t = self.head_trans(h)
+        if self.config.pivot is not None:
+            arm = p - torch.tensor(self.config.pivot, dtype=p.dtype, device=p.device)
+            t = t + quat_rotate(quat, arm.expand_as(t)) - arm
         eta = torch.sigmoid(self.head_eta(h)[..., 0])
         out = NodeTransforms(quat_wxyz=quat, S=S, t=t, eta=eta)
         if single:

@@ -39,6 +39,37 @@ def mask_l2(pred_alpha: Tensor, target_mask: Tensor) -> Float[Tensor, ""]:
     return torch.mean((p - t.to(p)) ** 2)
 
 
+def _blur(x: Tensor, sigma: float) -> Tensor:
+    """[1, 1, H, W] blurred by a normalised Gaussian of ``sigma`` px (separable, radius 3σ,
+    zero outside the image)."""
+    r = int(math.ceil(3 * sigma))
+    u = torch.arange(-r, r + 1, dtype=x.dtype, device=x.device)
+    k = torch.exp(-0.5 * (u / sigma) ** 2)
+    k = k / k.sum()
+    x = torch.nn.functional.conv2d(x, k.view(1, 1, 1, -1), padding=(0, r))
+    return torch.nn.functional.conv2d(x, k.view(1, 1, -1, 1), padding=(r, 0))
+
+
+def mask_blur_l2(
+    pred_alpha: Tensor, target_mask: Tensor, levels: int, px: float = 1.0
+) -> Float[Tensor, ""]:
+    """Mean over levels l = 1..``levels`` of the mean squared error between the rendered alpha
+    and the mask, both blurred by a Gaussian of σ = ``px`` · 2^l pixels. ‖Bp − Bt‖² =
+    ‖Bp‖² + ‖Bt‖² − 2⟨Bp, Bt⟩ with ‖Bp‖² unchanged by a shift, so a part whose silhouette
+    misses its target by a few σ is pulled towards it, where the full-resolution L2 only
+    thins it."""
+    p, t = _hw("pred_alpha", pred_alpha, 1), _hw("target_mask", target_mask, 1)
+    if p.shape != t.shape:
+        raise ValueError(f"pred_alpha {tuple(p.shape)} and target {tuple(t.shape)} differ")
+    if levels < 1 or not px > 0:
+        raise ValueError(f"levels must be >= 1 and px > 0, got {levels}, {px}")
+    d = (p - t.to(p))[None, None]
+    out = p.new_zeros(())
+    for level in range(1, levels + 1):
+        out = out + torch.mean(_blur(d, px * 2.0**level) ** 2)
+    return out / levels
+
+
 def psnr(pred: np.ndarray | Tensor, target: np.ndarray | Tensor) -> float:
     """Peak signal-to-noise ratio in dB for images in [0, 1] (inf when identical)."""
     p = pred.detach().cpu().double().numpy() if isinstance(pred, Tensor) else np.asarray(pred)

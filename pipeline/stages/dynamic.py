@@ -159,7 +159,7 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
     T = pre.frames.n_frames
 
     torch.manual_seed(config.seed)  # Ψ's trunk initialisation
-    net = DeformationNetwork(network_config(cfg)).to(device)
+    net = DeformationNetwork(network_config(cfg, rest.verts)).to(device)
     groups: list[dict] = [{"params": list(net.parameters()), "lr": cfg.lr, "base": cfg.lr}]
     if rest.rest_depth is not None:
         groups.append({"params": [rest.rest_depth], "lr": cfg.lr_rest_depth,
@@ -284,7 +284,7 @@ def _run(config: PipelineConfig, ctx: StageContext, inputs: Inputs) -> DynamicRe
     result = dataclasses.replace(result, metrics=metrics)
     save_result(result, ctx.stage_dir)
     atomic_torch_save(
-        {"config": network_config(cfg).to_dict(), "state_dict": net.state_dict()},
+        {"config": net.config.to_dict(), "state_dict": net.state_dict()},
         ctx.stage_dir / NET_NAME,
     )
     ctx.log(

@@ -44,8 +44,15 @@ def graph_config(cfg: DynamicConfig, seed: int) -> GraphConfig:
     return layer_config(GraphConfig, cfg, {"metric": "graph"}, seed=seed)
 
 
-def network_config(cfg: DynamicConfig) -> DeformNetConfig:
-    return layer_config(DeformNetConfig, cfg)
+def network_config(cfg: DynamicConfig, rest_verts: Tensor) -> DeformNetConfig:
+    """Ψ's config from the section; with ``rotation_pivot`` = centre its pivot is the centre
+    of ``rest_verts``' bounding box (the refined mesh's)."""
+    pivot = None
+    if cfg.rotation_pivot == "centre":
+        v = rest_verts.detach().float().cpu()
+        c = 0.5 * (v.min(0).values + v.max(0).values)
+        pivot = (float(c[0]), float(c[1]), float(c[2]))
+    return layer_config(DeformNetConfig, cfg, {}, pivot=pivot)
 
 
 def build_or_load_graph(

@@ -15,7 +15,7 @@ from pipeline.conventions.cameras import project_points
 from pipeline.deform import DeformationNetwork
 from pipeline.deform.skinning import SkinnedVertices
 from pipeline.losses.arap import arap_energy
-from pipeline.losses.image import mask_l2, rgb_l2
+from pipeline.losses.image import mask_blur_l2, mask_l2, rgb_l2
 from pipeline.losses.mesh_reg import normal_consistency
 from pipeline.losses.tracks import (
     ball_average,
@@ -159,6 +159,7 @@ class Objective:
         self.view_axis = torch.as_tensor(fwd, dtype=torch.float32, device=device)
         self.radius = float(pre.record.object_radius)
         self.res = res
+        self.blur_px = res / 256.0  # the coarse mask term's blur scales with the render
         self.viewmat = torch.as_tensor(self.camera.viewmat, dtype=torch.float32, device=device)
         self.K = torch.as_tensor(self.camera.K, dtype=torch.float32, device=device)
         self.tracks: TrackTargets | None = None
@@ -215,12 +216,17 @@ class Objective:
         sk, dg = rest.deform(net, self.times[sel], shape)
         refs: list[Tensor] = []
         masks: list[Tensor] = []
+        coarse: list[Tensor] = []
         rgbs: list[Tensor] = []
         outs = []
         for j, i in enumerate(idx.tolist()):
             out = render(rest.frame_gaussians(dg, j), self.camera, WHITE, backend=cfg.backend)
             refs.append(rgb_l2(out.rgb, self.target_rgb[i]))
             masks.append(mask_l2(out.alpha, self.target_mask[i]))
+            if cfg.w_mask_coarse > 0:
+                coarse.append(
+                    mask_blur_l2(out.alpha, self.target_mask[i], cfg.mask_levels, self.blur_px)
+                )
             rgbs.append(out.rgb)
             outs.append(out)
         terms: dict[str, Tensor] = {
@@ -228,6 +234,9 @@ class Objective:
             "mask": torch.stack(masks).mean(),
         }
         total = cfg.w_ref * terms["ref"] + cfg.w_mask * terms["mask"]
+        if coarse:
+            terms["mask_coarse"] = torch.stack(coarse).mean()
+            total = total + cfg.w_mask_coarse * terms["mask_coarse"]
         arap = rest.arap_at(rest_v)
         if arap is not None:
             terms["arap"] = arap_energy(

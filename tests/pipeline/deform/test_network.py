@@ -115,3 +115,31 @@ def test_network_validation():
     with pytest.raises(DeformError, match="tau"):
         net(torch.zeros(5, 3), torch.zeros(2, 2))
     assert DeformNetConfig.from_dict(SMALL.to_dict()) == SMALL
+
+
+def test_pivot_turns_each_node_about_it():
+    """With ``pivot`` = c the translation is the head's plus (R − I)(p − c), R the node's
+    rotation; without it the head's alone. The pivot survives the dict round trip."""
+    import dataclasses
+
+    from pipeline.conventions.rotations import quat_rotate
+
+    torch.manual_seed(3)
+    plain = DeformationNetwork(SMALL)
+    for head in (plain.head_rot, plain.head_trans):  # a non-trivial output
+        torch.nn.init.normal_(head.weight, std=0.3)
+        torch.nn.init.normal_(head.bias, std=0.3)
+    c = (0.1, -0.2, 0.3)
+    piv = DeformationNetwork(dataclasses.replace(SMALL, pivot=c))
+    piv.load_state_dict(plain.state_dict())
+    p, tau = torch.randn(7, 3), torch.tensor([0.2, 0.9])
+    a, b = plain(p, tau), piv(p, tau)
+    torch.testing.assert_close(a.quat_wxyz, b.quat_wxyz)
+    arm = p - torch.tensor(c)
+    want = a.t + quat_rotate(a.quat_wxyz, arm.expand_as(a.t)) - arm
+    torch.testing.assert_close(b.t, want)
+    assert (b.t - a.t).abs().max() > 0.01
+    cfg = dataclasses.replace(SMALL, pivot=c)
+    assert DeformNetConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(DeformError, match="pivot"):
+        DeformNetConfig(pivot=(0.0, float("nan"), 0.0))

@@ -153,7 +153,7 @@ def test_dynamic_sds_reaches_the_network_and_each_frame_conditions_its_views(job
     cond = term.condition(pre.frames.rgb, objective.camera)
     assert cond.n == T  # one condition per frame
     torch.manual_seed(0)
-    net = DeformationNetwork(network_config(dcfg))
+    net = DeformationNetwork(network_config(dcfg, rest.verts))
     idx = np.array([0, 2])
     seen = {}
 

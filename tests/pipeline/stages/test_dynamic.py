@@ -434,6 +434,37 @@ def test_ball_strain_setting_reaches_the_objective(done_job):
     assert 0.005 < float(terms["strain"]) < 0.0105
 
 
+def test_coarse_mask_setting_reaches_the_objective(done_job):
+    """``dynamic.w_mask_coarse`` > 0 adds ``mask_blur_l2`` of each sampled frame's rendered
+    alpha against its mask (at ``mask_levels``), weighted into the total."""
+    from pipeline.losses.image import mask_blur_l2
+    from pipeline.render import render
+    from pipeline.stages.dynamic_objective import WHITE, Objective
+
+    job, _ = done_job
+    ref = load_refine(job / "refine")
+    pre = load_preprocess(job / "preprocess")
+    graph = load_graph(job / "dynamic" / "graph.npz")
+    idx = np.array([0, 2])
+    net = _node_field(dynamic.RestModel(ref, graph, _cfg().dynamic, torch.device("cpu")), 1.0, 0.2)
+    totals = {}
+    for w in (0.0, 500.0):
+        cfg = _cfg(f"dynamic.w_mask_coarse={w}", "dynamic.mask_levels=2", "dynamic.tracks=false")
+        rest = dynamic.RestModel(ref, graph, cfg.dynamic, torch.device("cpu"))
+        obj = Objective(rest, pre, cfg.dynamic, torch.device("cpu"))
+        totals[w], terms, _ = obj(net, idx)
+    _, dg = rest.deform(net, obj.times[idx])
+    want = []
+    for j, i in enumerate(idx):
+        out = render(rest.frame_gaussians(dg, j), obj.camera, WHITE, backend=cfg.dynamic.backend)
+        want.append(float(mask_blur_l2(out.alpha, obj.target_mask[i], 2, obj.blur_px)))
+    assert float(terms["mask_coarse"]) == pytest.approx(np.mean(want), rel=1e-5)
+    assert float(terms["mask_coarse"]) > 0
+    assert float(totals[500.0] - totals[0.0]) == pytest.approx(
+        500.0 * float(terms["mask_coarse"]), rel=1e-4
+    )
+
+
 def test_layer_configs_are_filled_from_the_dynamic_section_by_name():
     import dataclasses as dc
 
@@ -444,11 +475,61 @@ def test_layer_configs_are_filled_from_the_dynamic_section_by_name():
         ["dynamic.n_nodes=77", "dynamic.graph=dijkstra", "dynamic.heat_t_coef=2.5",
          "dynamic.width=48", "dynamic.skips=[1, 2]", "dynamic.eta_bias_init=-1.5"]
     ).dynamic  # fmt: skip
-    g, n = graph_config(cfg, seed=9), network_config(cfg)
+    g, n = graph_config(cfg, seed=9), network_config(cfg, torch.zeros(3, 3))
     assert (g.n_nodes, g.metric, g.heat_t_coef, g.seed) == (77, "dijkstra", 2.5, 9)
     assert (n.width, n.skips, n.eta_bias_init) == (48, (1, 2), -1.5)
     # every field of the layers' configs is settable from the section (metric is its `graph`,
     # seed the job's) but the Dijkstra search radius (speed only)
     unset = {f.name for f in dc.fields(GraphConfig) if f.name not in type(cfg).model_fields}
     assert unset == {"metric", "seed", "dijkstra_radius_factor"}
-    assert all(f.name in type(cfg).model_fields for f in dc.fields(DeformNetConfig))
+    # and of Ψ's, but its pivot (from the rest mesh, by rotation_pivot)
+    assert {f.name for f in dc.fields(DeformNetConfig) if f.name not in type(cfg).model_fields} == {
+        "pivot"
+    }
+
+
+def test_rotation_pivot_centre_turns_the_mesh_rigidly_about_its_centre(done_job):
+    """``dynamic.rotation_pivot=centre`` (the default): Ψ's pivot is the refined mesh's box
+    centre, and one rotation at every node with a zero translation head is a rigid turn of
+    the whole mesh about it (exact for every skinning mode); with the node pivot the same
+    output turns each node in place, which is not a rigid motion of the mesh. net.pt keeps
+    the pivot."""
+    from pipeline.deform import DeformationNetwork
+    from pipeline.stages.dynamic_model import network_config
+
+    job, _ = done_job
+    ref = load_refine(job / "refine")
+    graph = load_graph(job / "dynamic" / "graph.npz")
+    ang = 0.7
+    c, s_ = np.cos(ang), np.sin(ang)
+    R = torch.tensor([[c, 0.0, s_], [0.0, 1.0, 0.0], [-s_, 0.0, c]], dtype=torch.float32)
+
+    def turning_net(cfg):
+        net = DeformationNetwork(network_config(cfg, ref.mesh.verts))
+        with torch.no_grad():  # heads' weights stay 0: the same output at every node
+            net.head_rot.bias.copy_(torch.tensor([0.0, 0.0, np.tan(ang / 2), 0.0]))
+        return net
+
+    taus = torch.tensor([0.0, 1.0])
+    v = ref.mesh.verts.float()
+    centre = 0.5 * (v.min(0).values + v.max(0).values)
+    want = (v - centre) @ R.T + centre
+    for mode in ("lbs", "dqs", "hybrid"):
+        cfg = _cfg(f"dynamic.skinning={mode}").dynamic
+        rest = dynamic.RestModel(ref, graph, cfg, torch.device("cpu"))
+        net = turning_net(cfg)
+        assert net.config.pivot == pytest.approx(centre.tolist())
+        with torch.no_grad():
+            sk, dg = rest.deform(net, taus)
+        assert (sk.verts - want).abs().max() < 1e-5
+        g0 = rest.rest_gaussians.means
+        assert (dg.means[1] - ((g0 - centre) @ R.T + centre)).abs().max() < 1e-5
+    node_cfg = _cfg("dynamic.rotation_pivot=node").dynamic
+    node = dynamic.RestModel(ref, graph, node_cfg, torch.device("cpu"))
+    net = turning_net(node_cfg)
+    assert net.config.pivot is None
+    with torch.no_grad():
+        sk, _ = node.deform(net, taus)
+    assert (sk.verts[1] - want).norm(dim=-1).mean() > 0.05
+    # the trained network's file carries its pivot
+    assert dynamic.load_network(job / "dynamic").config.pivot == pytest.approx(centre.tolist())

@@ -121,6 +121,9 @@ VARIANTS: dict[str, list[str]] = {
     # strain averaged over rest-space balls of 0.3 / 0.6 object radii (a bend's sides cancel)
     "strain_ball": ["dynamic.strain_radius=0.3"],
     "strain_ball6": ["dynamic.strain_radius=0.6"],
+    "track_fill": ["tracks.fill_background=true"],  # flow on frames with the backdrop filled
+    "track1e5": ["dynamic.w_track=1e5"],  # half the track weight
+    "ref3000": ["dynamic.w_ref=3000"],  # RGB weight between the preview's 1000 and the paper's 5000
     "mask_coarse": ["dynamic.w_mask_coarse=500"],  # pooled-mask L2 over 3 halvings
     "pivot_node": ["dynamic.rotation_pivot=node"],  # the default before 2026-12-22 (session 12)
 }

@@ -20,6 +20,9 @@ Columns (JSON rows have all of them, per scene and method):
   outside the image) after the track's start, the fraction the tracker flags not visible;
 - ``kept``: of the truly visible pairs after a track's start, the fraction the tracker still
   follows (1 − what it gave up on);
+- ``fast_end`` / ``fast_gain``: of the reference tracks both call visible at the last frame,
+  the fastest tenth (by true displacement from frame 0): their median endpoint error there
+  and the least-squares gain of their tracked displacement (1 = all of it; < 1 = they lag);
 - ``tracks``, ``seconds`` (tracking time).
 
 Targets (issue 20, 256²): epe_first4 <= 1 px, epe_clip <= 2.5 px and epe_peak <= 2.5 px,
@@ -53,6 +56,7 @@ METHODS: dict[str, dict] = {
     "no_revive": {"revive": False},
     "boundary_0.2": {"boundary": 0.2},
     "boundary_off": {"boundary": 0.0},
+    "fill": {"fill_background": True},
 }
 DEFAULT_METHODS = tuple(METHODS)
 
@@ -104,6 +108,17 @@ def score(tracks, xy_true: np.ndarray, vis_true: np.ndarray) -> dict:
     per = [np.median(err[t][both[t]]) for t in range(1, T) if both[t].any()]
     hidden = after & ~vis_true & ~np.isnan(xy_true[..., 0])
     shown = after & vis_true
+    # the fastest tenth of the reference tracks still followed at the last frame: their
+    # median error there and the least-squares gain of their tracked displacement
+    last = both[T - 1] & ref
+    fast_err = fast_gain = float("nan")
+    if last.sum() >= 10:
+        d_true = xy_true[T - 1, last] - xy_true[0, last]
+        d_trk = tracks.xy[T - 1, last] - tracks.xy[0, last]
+        top = np.argsort(-np.linalg.norm(d_true, axis=-1))[: max(1, int(last.sum()) // 10)]
+        fast_err = float(np.median(np.linalg.norm(d_trk[top] - d_true[top], axis=-1)))
+        den = float((d_true[top] ** 2).sum())
+        fast_gain = float((d_trk[top] * d_true[top]).sum()) / den if den > 0 else float("nan")
     return {
         "epe_first4": float(max(first)) if first else float("nan"),
         "epe_clip": float(np.median(err[both])) if both.any() else float("nan"),
@@ -115,13 +130,15 @@ def score(tracks, xy_true: np.ndarray, vis_true: np.ndarray) -> dict:
         if (shown & ref[None]).any()
         else float("nan"),
         "tracks": int(tracks.n_tracks),
+        "fast_end": fast_err,
+        "fast_gain": fast_gain,
         "epe_per_frame": [float(x) for x in per],
     }
 
 
 HEADER = (
     f"{'scene':<9} {'method':<14} {'first4':>7} {'clip':>6} {'peak':>6} {'occl':>6} "
-    f"{'kept':>6} {'kept0':>6} {'tracks':>7} {'s':>6}"
+    f"{'kept':>6} {'kept0':>6} {'fast':>6} {'fgain':>6} {'tracks':>7} {'s':>6}"
 )
 
 
@@ -129,7 +146,8 @@ def _fmt(r: dict) -> str:
     occ = "   n/a" if r["occl_flag"] is None else f"{r['occl_flag']:6.3f}"
     return (
         f"{r['scene']:<9} {r['method']:<14} {r['epe_first4']:7.3f} {r['epe_clip']:6.3f} "
-        f"{r['epe_peak']:6.3f} {occ} {r['kept']:6.3f} {r['kept_ref']:6.3f} {r['tracks']:7d} "
+        f"{r['epe_peak']:6.3f} {occ} {r['kept']:6.3f} {r['kept_ref']:6.3f} "
+        f"{r['fast_end']:6.2f} {r['fast_gain']:6.3f} {r['tracks']:7d} "
         f"{r['seconds']:6.1f}"
     )
 

@@ -243,6 +243,12 @@ class TracksConfig(_Section):
         "this (a motion boundary: an occluding edge; 0 = off)",
     )
     reseed: bool = Field(True, description="start new tracks where the mask has none")
+    fill_background: bool = Field(
+        False,
+        description="before the flow, paint each frame's background with its nearest "
+        "foreground colour (pipeline.tracking.flow.fill_background), so patches at the "
+        "silhouette do not see a still backdrop that pulls the flow of a moving edge to zero",
+    )
     revive: bool = Field(
         True, description="re-find lost reference tracks by direct reference-to-frame matches"
     )

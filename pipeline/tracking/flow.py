@@ -78,6 +78,19 @@ def flow_image(rgb: np.ndarray, image: str) -> np.ndarray:
     raise TrackingError(f"image must be 'chroma' or 'gray' here, got {image!r}")
 
 
+def fill_background(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``rgb`` [H, W, 3] with every background pixel (``mask`` <= 0.5) given the colour of
+    its nearest foreground pixel (exact Euclidean distance transform); ``rgb`` itself when
+    the frame has no foreground or no background."""
+    from scipy.ndimage import distance_transform_edt
+
+    fg = np.asarray(mask) > 0.5
+    if not fg.any() or fg.all():
+        return rgb
+    iy, ix = distance_transform_edt(~fg, return_distances=False, return_indices=True)
+    return rgb[iy, ix]
+
+
 def _dis(preset: str):
     import cv2
 

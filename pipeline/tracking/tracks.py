@@ -61,6 +61,7 @@ class TrackParams:
     anchor: bool = True  # drift correction against the seed frame
     anchor_max_px: float = 3.0
     reseed: bool = True
+    fill_background: bool = False  # flow on frames whose backdrop is the nearest object colour
     revive: bool = True  # re-find lost reference tracks by direct reference -> frame matches
     sigma_px: float = 1.0  # confidence scale
     boundary: float = 1.0  # motion-boundary threshold (px²/px²; 0 = off), see _motion_boundary
@@ -198,14 +199,19 @@ def track_points(
     image = choose_image(rgb[ref_frame], masks[ref_frame]) if p.image == "auto" else p.image
 
     plain: dict[tuple[int, int], np.ndarray] = {}  # flows without an initial field
+    seen = rgb
+    if p.fill_background:
+        from pipeline.tracking.flow import fill_background
+
+        seen = np.stack([fill_background(x, m) for x, m in zip(rgb, masks)])
 
     def flow(a: int, b: int, init: np.ndarray | None = None) -> np.ndarray:
         """Flow from frame a to frame b; the ones without ``init`` are computed once (the
         anchor's and the revival's backward matches are the same)."""
         if init is not None:
-            return dense_flow(rgb[a], rgb[b], p.method, init=init, image=image)
+            return dense_flow(seen[a], seen[b], p.method, init=init, image=image)
         if (a, b) not in plain:
-            plain[(a, b)] = dense_flow(rgb[a], rgb[b], p.method, image=image)
+            plain[(a, b)] = dense_flow(seen[a], seen[b], p.method, image=image)
         return plain[(a, b)]
 
     mask_e = [_eroded(m, p.erode_px) for m in masks]

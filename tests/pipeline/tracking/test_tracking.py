@@ -71,6 +71,45 @@ def test_tracks_of_a_known_translation_are_exact(method):
         assert np.percentile(err, 90) <= 0.5
 
 
+def test_tracks_of_a_known_translation_stay_exact_with_the_background_filled():
+    step = (1.3, -0.7)
+    rgb, masks = _translation_clip(8, step)
+    tr = track_points(rgb, masks, TrackParams(stride=6, reseed=False, fill_background=True))
+    ref = tr.start == 0
+    for t in range(1, 8):
+        vis = tr.visible[t] & ref
+        assert vis.mean() > 0.8 * ref.mean()
+        err = np.linalg.norm(tr.xy[t, vis] - (tr.xy[0, vis] + np.array(step) * t), axis=-1)
+        assert np.median(err) <= 0.25, (t, float(np.median(err)))
+
+
+def test_fill_background_gives_each_backdrop_pixel_its_nearest_object_colour():
+    from scipy.spatial import cKDTree
+
+    from pipeline.tracking.flow import fill_background
+
+    rng = np.random.default_rng(1)
+    h, w = 40, 52
+    mask = np.zeros((h, w), np.float32)
+    mask[rng.integers(0, h, 25), rng.integers(0, w, 25)] = 1.0
+    mask[10:18, 30:41] = 1.0
+    yy, xx = np.mgrid[0:h, 0:w]
+    rgb = np.stack([yy / h, xx / w, np.zeros_like(xx, float)], -1).astype(
+        np.float32
+    )  # colour = position
+    out = fill_background(rgb, mask)
+    fg = mask > 0.5
+    np.testing.assert_array_equal(out[fg], rgb[fg])
+    src = np.stack([out[..., 0] * h, out[..., 1] * w], -1)[~fg]  # the pixel each colour came from
+    assert np.allclose(src, np.round(src), atol=1e-3)
+    src = np.round(src).astype(int)
+    assert fg[src[:, 0], src[:, 1]].all()  # a foreground pixel ...
+    dist = np.linalg.norm(src - np.stack([yy[~fg], xx[~fg]], -1), axis=-1)
+    best, _ = cKDTree(np.argwhere(fg)).query(np.argwhere(~fg))
+    np.testing.assert_allclose(dist, best, atol=1e-6)  # ... at the least distance
+    assert fill_background(rgb, np.zeros((h, w))) is rgb  # nothing to fill from
+
+
 def test_anchor_does_not_break_an_exact_translation():
     rgb, masks = _translation_clip(10, (2.1, 0.9))
     for anchor in (False, True):

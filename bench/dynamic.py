@@ -56,8 +56,10 @@ Targets (preview preset, 256²), printed as met / NOT met after the table; the e
 Variants: default (the preview preset: hybrid skinning, heat geodesics, ARAP + normal
 consistency, track loss, edge strain, depth anchor, node rotations about the mesh centre),
 pivot_node (each node's rotation about the node itself, the default before 2026-12-22,
-dynamic.rotation_pivot=node), mask_coarse (an extra mask L2 on alpha and mask blurred at
-2, 4, 8 px, dynamic.w_mask_coarse=500), tracks_off (dynamic.tracks=false),
+dynamic.rotation_pivot=node), tracks_unfilled (the tracker before 2026-12-22: flow on the
+frames as they are, each step started from zero), mask_coarse (an extra mask L2 on alpha
+and mask blurred at 2, 4, 8 px, dynamic.w_mask_coarse=500), track1e5 (half the track
+weight), ref3000 (RGB weight 3000), tracks_off (dynamic.tracks=false),
 strain_off (dynamic.w_strain=0), depth10 (a weak per-vertex depth-motion prior,
 w_depth = 10), depth_mean_off (no depth anchor, w_depth_mean = 0), rest_depth (learn the
 rest depth along the reference rays), arap5 (w_arap = 5), relift (re-seeded tracks lifted
@@ -121,7 +123,8 @@ VARIANTS: dict[str, list[str]] = {
     # strain averaged over rest-space balls of 0.3 / 0.6 object radii (a bend's sides cancel)
     "strain_ball": ["dynamic.strain_radius=0.3"],
     "strain_ball6": ["dynamic.strain_radius=0.6"],
-    "track_fill": ["tracks.fill_background=true"],  # flow on frames with the backdrop filled
+    # the tracker before 2026-12-22 (session 12): no backdrop fill, no constant-velocity start
+    "tracks_unfilled": ["tracks.fill_background=false", "tracks.predict=false"],
     "track1e5": ["dynamic.w_track=1e5"],  # half the track weight
     "ref3000": ["dynamic.w_ref=3000"],  # RGB weight between the preview's 1000 and the paper's 5000
     "mask_coarse": ["dynamic.w_mask_coarse=500"],  # pooled-mask L2 over 3 halvings

@@ -46,7 +46,14 @@ import numpy as np
 # method name -> TrackParams overrides (the default is the tracks stage's default config)
 METHODS: dict[str, dict] = {
     "default": {},
-    "dis_plain": {"method": "dis_medium", "image": "gray", "anchor": False, "boundary": 0.0},
+    "dis_plain": {
+        "method": "dis_medium",
+        "image": "gray",
+        "anchor": False,
+        "boundary": 0.0,
+        "fill_background": False,
+        "predict": False,
+    },
     "dis_gray": {"image": "gray"},
     "no_anchor": {"anchor": False},
     "dis_medium": {"method": "dis_medium"},
@@ -56,7 +63,11 @@ METHODS: dict[str, dict] = {
     "no_revive": {"revive": False},
     "boundary_0.2": {"boundary": 0.2},
     "boundary_off": {"boundary": 0.0},
-    "fill": {"fill_background": True},
+    # the default before 2026-12-22 (session 12): flow on the frames as they are, each step
+    # from zero; and each of the two changes alone
+    "unfilled": {"fill_background": False, "predict": False},
+    "fill_only": {"predict": False},
+    "predict_only": {"fill_background": False},
 }
 DEFAULT_METHODS = tuple(METHODS)
 

@@ -243,11 +243,17 @@ class TracksConfig(_Section):
         "this (a motion boundary: an occluding edge; 0 = off)",
     )
     reseed: bool = Field(True, description="start new tracks where the mask has none")
+    predict: bool = Field(
+        True,
+        description="start each step's DIS flow from the previous step's flow (a constant-"
+        "velocity guess for fast parts; docs/tracks.md §1)",
+    )
     fill_background: bool = Field(
-        False,
+        True,
         description="before the flow, paint each frame's background with its nearest "
         "foreground colour (pipeline.tracking.flow.fill_background), so patches at the "
-        "silhouette do not see a still backdrop that pulls the flow of a moving edge to zero",
+        "silhouette do not see a still backdrop that pulls the flow of a moving edge to zero "
+        "(docs/tracks.md §1)",
     )
     revive: bool = Field(
         True, description="re-find lost reference tracks by direct reference-to-frame matches"

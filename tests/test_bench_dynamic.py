@@ -39,6 +39,10 @@ def test_variants_and_scenes(bench):
     assert bench.VARIANTS["strain_ball"] == ["dynamic.strain_radius=0.3"]
     assert bench.VARIANTS["pivot_node"] == ["dynamic.rotation_pivot=node"]
     assert bench.VARIANTS["mask_coarse"] == ["dynamic.w_mask_coarse=500"]
+    assert bench.VARIANTS["tracks_unfilled"] == [
+        "tracks.fill_background=false",
+        "tracks.predict=false",
+    ]
     for old in ("lbs", "dqs", "euclidean", "arap_off", "nc_off", "depth_off"):
         assert old in bench.VARIANTS
     assert bench.SCENES == ("bend", "limb", "twist", "touching", "swing", "turn", "htwist")

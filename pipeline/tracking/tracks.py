@@ -61,7 +61,8 @@ class TrackParams:
     anchor: bool = True  # drift correction against the seed frame
     anchor_max_px: float = 3.0
     reseed: bool = True
-    fill_background: bool = False  # flow on frames whose backdrop is the nearest object colour
+    fill_background: bool = True  # flow on frames whose backdrop is the nearest object colour
+    predict: bool = True  # start each step's DIS flow from the previous step's (constant velocity)
     revive: bool = True  # re-find lost reference tracks by direct reference -> frame matches
     sigma_px: float = 1.0  # confidence scale
     boundary: float = 1.0  # motion-boundary threshold (px²/px²; 0 = off), see _motion_boundary
@@ -275,8 +276,14 @@ def track_points(
     ref_ids = alive.copy()
     anchors: dict[int, _Anchor] = {ref_frame: _Anchor(H, W)} if p.anchor else {}
 
+    prev_fwd: np.ndarray | None = None
     for t in range(ref_frame, T - 1):
-        fwd = flow(t, t + 1)
+        if p.predict and prev_fwd is not None:
+            fwd = flow(t, t + 1, init=prev_fwd)
+            plain[(t, t + 1)] = fwd
+        else:
+            fwd = flow(t, t + 1)
+        prev_fwd = fwd
         bwd = flow(t + 1, t)
         for a in anchors.values():
             a.advance(fwd)

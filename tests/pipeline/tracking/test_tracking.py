@@ -71,10 +71,12 @@ def test_tracks_of_a_known_translation_are_exact(method):
         assert np.percentile(err, 90) <= 0.5
 
 
-def test_tracks_of_a_known_translation_stay_exact_with_the_background_filled():
+@pytest.mark.parametrize("fill,predict", [(True, False), (False, True), (True, True)])
+def test_tracks_of_a_known_translation_stay_exact_with_fill_and_prediction(fill, predict):
     step = (1.3, -0.7)
     rgb, masks = _translation_clip(8, step)
-    tr = track_points(rgb, masks, TrackParams(stride=6, reseed=False, fill_background=True))
+    params = TrackParams(stride=6, reseed=False, fill_background=fill, predict=predict)
+    tr = track_points(rgb, masks, params)
     ref = tr.start == 0
     for t in range(1, 8):
         vis = tr.visible[t] & ref

@@ -54,7 +54,8 @@ Targets (preview preset, 256²), printed as met / NOT met after the table; the e
   ``--compare rows.json`` prints it again for rows written earlier, without running.
 
 Variants: default (the preview preset: hybrid skinning, heat geodesics, ARAP + normal
-consistency, track loss, edge strain, depth anchor, node rotations about the mesh centre),
+consistency, track loss, edge strain (ARAP and strain robust, Cauchy at 0.3), depth anchor,
+node rotations about the mesh centre),
 pivot_node (each node's rotation about the node itself, the default before 2026-12-22,
 dynamic.rotation_pivot=node), tracks_unfilled (the tracker before 2026-12-22: flow on the
 frames as they are, each step started from zero), mask_coarse (an extra mask L2 on alpha
@@ -63,7 +64,8 @@ weight), ref3000 (RGB weight 3000), tracks_off (dynamic.tracks=false),
 strain_off (dynamic.w_strain=0), depth10 (a weak per-vertex depth-motion prior,
 w_depth = 10), depth_mean_off (no depth anchor, w_depth_mean = 0), rest_depth (learn the
 rest depth along the reference rays), arap5 (w_arap = 5), relift (re-seeded tracks lifted
-through the current motion), robust (Cauchy ARAP and strain at scale 0.3), volume_off (no
+through the current motion), rigidity_quadratic (ARAP and strain quadratic, the default
+before 2026-12-22; the default's are Cauchy at scale 0.3), volume_off (no
 volume preservation, w_volume = 0), strain_ball / strain_ball6 (the strain averaged
 over rest-space balls of 0.3 / 0.6 object radii, dynamic.strain_radius), lr1e-3 (the
 learning rate before the preview's 2e-3), before_tracks (the preview preset
@@ -114,10 +116,12 @@ VARIANTS: dict[str, list[str]] = {
         "dynamic.w_arap=5",
         "dynamic.w_depth_mean=0",
         "dynamic.w_volume=0",
+        "dynamic.rotation_pivot=node",
+        "dynamic.rigidity_robust=0",
     ],
     "depth_mean_off": ["dynamic.w_depth_mean=0"],
     "relift": ["dynamic.relift=true"],  # re-seeded tracks lifted through the current motion
-    "robust": ["dynamic.rigidity_robust=0.3"],  # Cauchy ARAP and strain
+    "rigidity_quadratic": ["dynamic.rigidity_robust=0"],  # the default before 2026-12-22
     "lr1e-3": ["dynamic.lr=1e-3"],  # the preview's learning rate before 2026-12-17 (session 5)
     "volume_off": ["dynamic.w_volume=0"],  # no volume preservation (the preview before 2026-12-21)
     # strain averaged over rest-space balls of 0.3 / 0.6 object radii (a bend's sides cancel)

@@ -498,12 +498,13 @@ class DynamicConfig(_SdsSettings):
         "1 = the whole closed mesh)",
     )
     rigidity_robust: float = Field(
-        0.0,
+        0.3,
         ge=0,
         le=10,
         description="robust scale of the ARAP and strain terms, as a relative edge change "
-        "(0 = quadratic): above it an edge's cost grows logarithmically, so a hinge or a gap "
-        "the static mesh closed can stretch a few edges while a squeeze of many stays costly",
+        "(0 = quadratic, paper preset 0): above it an edge's cost grows logarithmically, so "
+        "a joint's skin or a gap the static mesh closed can stretch a few edges while a "
+        "squeeze of many stays costly (docs/tracks.md session 12: limb 0.775 -> 0.867)",
     )
     normal_consistency: bool = Field(True, description="use normal consistency (ablation)")
     w_normal: float = Field(10.0, ge=0, description="normal-consistency weight (paper 10)")
@@ -712,6 +713,7 @@ _PAPER: dict[str, Any] = {
     "dynamic.w_strain": 0.0,  # not in the paper
     "dynamic.w_depth_mean": 0.0,  # not in the paper
     "dynamic.w_volume": 0.0,  # not in the paper
+    "dynamic.rigidity_robust": 0.0,  # the paper's ARAP is quadratic
 }
 
 

@@ -417,7 +417,12 @@ def test_ball_strain_setting_reaches_the_objective(done_job):
     ref = load_refine(job / "refine")
     pre = load_preprocess(job / "preprocess")
     graph = load_graph(job / "dynamic" / "graph.npz")
-    cfg = _cfg("dynamic.w_strain=1000", "dynamic.strain_radius=0.3", "dynamic.tracks=false")
+    cfg = _cfg(
+        "dynamic.w_strain=1000",
+        "dynamic.strain_radius=0.3",
+        "dynamic.tracks=false",
+        "dynamic.rigidity_robust=0",  # the quadratic form, compared below
+    )
     rest = dynamic.RestModel(ref, graph, cfg.dynamic, torch.device("cpu"))
     obj = Objective(rest, pre, cfg.dynamic, torch.device("cpu"))
     assert obj.strain_ball is not None

@@ -18,12 +18,13 @@ e = (r_t − r_0) − (g_t − g_0). Printed for the last frame (docs/tracks.md 
   the mean signed error along a, and the mean |e|. A shear shows as opposite signs on the
   two sides of the same end; a part sliding along its axis as one sign on both.
 
-    .venv/bin/python bench/motion_split.py --job W/job_bend --data W/data_bend
+    .venv/bin/python bench/motion_split.py --job W/job_bend --data W/data_bend [--json PATH]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -107,8 +108,11 @@ def main() -> int:
         "--radius", type=float, default=0.06, help="ball for the local axis (truth units)"
     )
     ap.add_argument("--frame", type=int, default=-1, help="result frame (default the last)")
+    ap.add_argument("--json", type=Path, help="write the split here as JSON")
     args = ap.parse_args()
     out = split(args.job, args.data, args.radius, args.frame)
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
     print(
         f"frame {out['frame']}: |e| {out['err']:.4f}  normal {out['normal']:.4f}  "
         f"tangential {out['tangential']:.4f}  along the axis {out['along_axis']:.4f}"

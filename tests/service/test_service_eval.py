@@ -152,6 +152,10 @@ def _start_eval(
         text=True,
         env=full | (env or {}),
         cwd=tmp_path,
+        # Ctrl-C as a terminal delivers it, whatever this suite inherited: a shell starting the
+        # suite as a background job (`cmd &` without job control) leaves SIGINT ignored, and
+        # the child would inherit that
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     assert proc.stdout is not None
     first = proc.stdout.readline()

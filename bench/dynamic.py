@@ -65,7 +65,8 @@ strain_off (dynamic.w_strain=0), depth10 (a weak per-vertex depth-motion prior,
 w_depth = 10), depth_mean_off (no depth anchor, w_depth_mean = 0), rest_depth (learn the
 rest depth along the reference rays), arap5 (w_arap = 5), relift (re-seeded tracks lifted
 through the current motion), rigidity_quadratic (ARAP and strain quadratic, the default
-before 2026-12-22; the default's are Cauchy at scale 0.3), volume_off (no
+before 2026-12-22; the default's are Cauchy at scale 0.3), before_session12 (all three of
+session 12's changes undone), volume_off (no
 volume preservation, w_volume = 0), strain_ball / strain_ball6 (the strain averaged
 over rest-space balls of 0.3 / 0.6 object radii, dynamic.strain_radius), lr1e-3 (the
 learning rate before the preview's 2e-3), before_tracks (the preview preset
@@ -122,6 +123,13 @@ VARIANTS: dict[str, list[str]] = {
     "depth_mean_off": ["dynamic.w_depth_mean=0"],
     "relift": ["dynamic.relift=true"],  # re-seeded tracks lifted through the current motion
     "rigidity_quadratic": ["dynamic.rigidity_robust=0"],  # the default before 2026-12-22
+    # the preview before session 12 (2026-12-22): node pivot, unfilled tracks, quadratic rigidity
+    "before_session12": [
+        "dynamic.rotation_pivot=node",
+        "tracks.fill_background=false",
+        "tracks.predict=false",
+        "dynamic.rigidity_robust=0",
+    ],
     "lr1e-3": ["dynamic.lr=1e-3"],  # the preview's learning rate before 2026-12-17 (session 5)
     "volume_off": ["dynamic.w_volume=0"],  # no volume preservation (the preview before 2026-12-21)
     # strain averaged over rest-space balls of 0.3 / 0.6 object radii (a bend's sides cancel)

@@ -121,6 +121,9 @@ class DeformationNetwork(nn.Module):
         self.head_strain = nn.Linear(config.width, 6)
         self.head_trans = nn.Linear(config.width, 3)
         self.head_eta = nn.Linear(config.width, 1)
+        # not in the state dict: the config carries it (net.pt files without one load too)
+        pivot = torch.tensor(config.pivot if config.pivot is not None else (0.0, 0.0, 0.0))
+        self.register_buffer("pivot", pivot, persistent=False)
         self.reset_heads()
 
     def reset_heads(self) -> None:
@@ -161,7 +164,7 @@ class DeformationNetwork(nn.Module):
         S = eye + symmetric_from_6(self.head_strain(h))
         t = self.head_trans(h)
         if self.config.pivot is not None:
-            arm = p - torch.tensor(self.config.pivot, dtype=p.dtype, device=p.device)
+            arm = p - self.pivot.to(p.dtype)
             t = t + quat_rotate(quat, arm.expand_as(t)) - arm
         eta = torch.sigmoid(self.head_eta(h)[..., 0])
         out = NodeTransforms(quat_wxyz=quat, S=S, t=t, eta=eta)

@@ -278,12 +278,7 @@ def track_points(
 
     prev_fwd: np.ndarray | None = None
     for t in range(ref_frame, T - 1):
-        if p.predict and prev_fwd is not None:
-            fwd = flow(t, t + 1, init=prev_fwd)
-            plain[(t, t + 1)] = fwd
-        else:
-            fwd = flow(t, t + 1)
-        prev_fwd = fwd
+        fwd = prev_fwd = flow(t, t + 1, init=prev_fwd if p.predict else None)
         bwd = flow(t + 1, t)
         for a in anchors.values():
             a.advance(fwd)

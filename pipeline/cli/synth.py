@@ -7,7 +7,7 @@ import logging
 
 # Kept literal so that ``dm4d --help`` does not import torch; a test checks it equals
 # pipeline.synthetic.SCENES.
-SCENE_NAMES = ("bend", "limb", "twist", "touching", "swing", "turn", "htwist")
+SCENE_NAMES = ("bend", "limb", "twist", "touching", "swing", "turn", "htwist", "wave")
 
 _DESCRIPTION = """\
 Render one of the procedural 4D scenes (known geometry and motion) into a dataset folder:

@@ -1,4 +1,5 @@
-"""Procedural 4D scenes with known motion: bend, limb, twist, touching, swing, turn, htwist.
+"""Procedural 4D scenes with known motion: bend, limb, twist, touching, swing, turn, htwist,
+wave.
 
 Each scene is a closed, outward-wound tube mesh (fixed topology) inside a sphere of radius
 0.5 at frame 0, plus an analytic deformation field. The field is given by its local rigid
@@ -43,7 +44,7 @@ from pipeline.synthetic.scene_base import (
     smoothstep,
 )
 
-SCENES: tuple[str, ...] = ("bend", "limb", "twist", "touching", "swing", "turn", "htwist")
+SCENES: tuple[str, ...] = ("bend", "limb", "twist", "touching", "swing", "turn", "htwist", "wave")
 
 
 class BendScene(SyntheticScene):
@@ -375,6 +376,80 @@ class HTwistScene(SyntheticScene):
         return rot_x(self.twist_angle(p[:, 0], tau)), np.zeros_like(p)
 
 
+class WaveScene(SyntheticScene):
+    """A capsule on the Y axis with a bend that travels along it (a crawling motion).
+
+    The curvature is a cos² bump of half-width ``bump_halfwidth`` along y whose centre moves
+    from y = -0.3 to y = +0.3 over tau, with a total turn of ``max_turn`` (90 deg x
+    amplitude) that ramps in over the first quarter of tau (smoothstep). The centre slice
+    stays fixed, so while the bump is below it the lower end is swung out, and once the bump
+    has passed it the upper end is: which part moves changes over time. Every cross-section
+    moves rigidly: rotation about Z by -theta(y, tau), theta the curvature integrated from 0.
+    """
+
+    name = "wave"
+    summary = "travelling bend: where the object bends moves along it over time"
+    _salt = 8
+    radius = 0.08
+    half_length = 0.36  # body; caps add ``radius`` at each end
+    bump_halfwidth = 0.25
+    _grid = np.linspace(-0.5, 0.5, 4001)
+
+    def _build(self):
+        tube = capsule_along_y(self.half_length, self.radius, self.radius, self.radius, 40, 50, 8)
+        return tube, self._colors(tube, hue_span=0.5, n_bands=12, n_sectors=6)
+
+    @property
+    def max_turn(self) -> float:
+        return math.radians(90.0) * self.amplitude
+
+    def bump_centre(self, tau: float) -> float:
+        return -0.3 + 0.6 * _check_tau(tau)
+
+    @staticmethod
+    def _window_cdf(x: np.ndarray) -> np.ndarray:
+        """Integral of cos²(pi u / 2) over u in [-1, x], clipped to [0, 1] (its total is 1)."""
+        x = np.clip(x, -1.0, 1.0)
+        return 0.5 * (x + 1.0) + np.sin(np.pi * x) / (2.0 * np.pi)
+
+    def turn_angle(self, y: np.ndarray | float, tau: float) -> np.ndarray:
+        """Cross-section rotation theta (radians) at rest height y: the curvature
+        integrated from the fixed centre slice y = 0."""
+        tau = _check_tau(tau)
+        a = self.max_turn * float(smoothstep(np.array(tau / 0.25)))
+        w, c = self.bump_halfwidth, self.bump_centre(tau)
+        y = np.asarray(y, dtype=np.float64)
+        return a * (self._window_cdf((y - c) / w) - self._window_cdf(np.array(-c / w)))
+
+    def curvature(self, y: np.ndarray | float, tau: float) -> np.ndarray:
+        """d theta / dy at rest height y."""
+        tau = _check_tau(tau)
+        a = self.max_turn * float(smoothstep(np.array(tau / 0.25)))
+        w, c = self.bump_halfwidth, self.bump_centre(tau)
+        x = (np.asarray(y, dtype=np.float64) - c) / w
+        return np.where(np.abs(x) <= 1.0, a / w * np.cos(0.5 * np.pi * x) ** 2, 0.0)
+
+    def _centreline(self, tau: float) -> tuple[np.ndarray, np.ndarray]:
+        """The bent centre line on the grid: c(y) = integral from 0 of (sin, cos)(theta)."""
+        g = self._grid
+        th = self.turn_angle(g, tau)
+        mid = 0.5 * np.diff(g)
+        cx = np.concatenate([[0.0], np.cumsum(mid * (np.sin(th[1:]) + np.sin(th[:-1])))])
+        cy = np.concatenate([[0.0], np.cumsum(mid * (np.cos(th[1:]) + np.cos(th[:-1])))])
+        i0 = int(np.argmin(np.abs(g)))  # the grid holds y = 0 exactly
+        return cx - cx[i0], cy - cy[i0]
+
+    def _field(self, p, tau):
+        s = p[:, 1]
+        R = rot_z(-self.turn_angle(s, tau))
+        cx, cy = self._centreline(tau)
+        c = np.stack([np.interp(s, self._grid, cx), np.interp(s, self._grid, cy), 0 * s], 1)
+        if _check_tau(tau) == 0.0:  # the rest pose exactly
+            return np.broadcast_to(np.eye(3), (len(s), 3, 3)).copy(), np.zeros_like(p)
+        t = c - R[:, :, 1] * s[:, None]  # c(y) - R @ (0, y, 0)
+        return R, t
+
+
 _REGISTRY: dict[str, type[SyntheticScene]] = {
     cls.name: cls
     for cls in (
@@ -385,6 +460,7 @@ _REGISTRY: dict[str, type[SyntheticScene]] = {
         SwingScene,
         TurnScene,
         HTwistScene,
+        WaveScene,
     )
 }
 

@@ -142,7 +142,7 @@ def test_npz_writer_is_deterministic_and_loadable(tmp_path):
         (
             ["nope"],
             "invalid choice: 'nope' (choose from 'bend', 'limb', 'twist', 'touching', "
-            "'swing', 'turn', 'htwist')",
+            "'swing', 'turn', 'htwist', 'wave')",
         ),
         (["twist", "--frames", "0"], "argument --frames: expected a positive integer, got 0"),
         (["twist", "--res", "63"], "argument --res: expected an even side length"),

@@ -47,7 +47,7 @@ def scene(request) -> SyntheticScene:
 
 
 def test_scene_names_match_cli():
-    assert SCENES == ("bend", "limb", "twist", "touching", "swing", "turn", "htwist")
+    assert SCENES == ("bend", "limb", "twist", "touching", "swing", "turn", "htwist", "wave")
     assert SCENE_NAMES == SCENES
 
 
@@ -427,3 +427,37 @@ def test_htwist_left_end_fixed_right_end_turned_about_x():
 
 def ease_(tau: float) -> float:
     return 0.5 - 0.5 * math.cos(math.pi * tau)
+
+
+def test_wave_centre_line_is_an_arc_length_curve_whose_bend_travels():
+    sc = get_scene("wave", seed=0)
+    assert sc.__class__.__name__ == "WaveScene"
+    y = np.linspace(-0.44, 0.44, 881)
+    axis = np.stack([np.zeros_like(y), y, np.zeros_like(y)], 1)
+    peaks = []
+    for tau in (0.3, 0.5, 0.7):
+        R, t = sc.transform_at(torch.from_numpy(axis), tau)
+        c = (torch.einsum("mij,mj->mi", R.double(), torch.from_numpy(axis)) + t.double()).numpy()
+        d = np.diff(c, axis=0)
+        # the centre line keeps its length (unit speed) and its tangent is the turn angle
+        np.testing.assert_allclose(np.linalg.norm(d, axis=1), np.diff(y), rtol=1e-4)
+        tangent = np.arctan2(d[:, 0], d[:, 1])
+        theta = sc.turn_angle(0.5 * (y[1:] + y[:-1]), tau)
+        np.testing.assert_allclose(tangent, theta, atol=1e-4)
+        # the slice at y = 0 stays put; the whole turn is inside the tube once ramped in
+        i0 = int(np.argmin(np.abs(y)))
+        assert np.abs(c[i0]).max() < 1e-6
+        total = float(sc.turn_angle(0.44, tau) - sc.turn_angle(-0.44, tau))
+        assert total == pytest.approx(sc.max_turn, abs=1e-9)
+        # the curvature is the derivative of the turn angle, peaked at the bump's centre
+        k = sc.curvature(y, tau)
+        np.testing.assert_allclose(np.gradient(sc.turn_angle(y, tau), y), k, atol=2e-2)
+        peaks.append(float(y[np.argmax(k)]))
+    np.testing.assert_allclose(peaks, [-0.12, 0.0, 0.12], atol=1e-3)
+    # which end moves changes: the lower end while the bump is below the centre, then the upper
+    rest = sc.rest_mesh.verts.numpy()
+    top, bottom = sc.landmarks["top"], sc.landmarks["bottom"]
+    early = sc.verts_at(0.3).numpy() - rest
+    late = sc.verts_at(0.7).numpy() - rest
+    assert np.linalg.norm(early[bottom]) > 3 * np.linalg.norm(early[top])
+    assert np.linalg.norm(late[top]) > 3 * np.linalg.norm(late[bottom])

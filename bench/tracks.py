@@ -25,11 +25,19 @@ Columns (JSON rows have all of them, per scene and method):
   and the least-squares gain of their tracked displacement (1 = all of it; < 1 = they lag);
 - ``tracks``, ``seconds`` (tracking time).
 
+``--input`` picks the frames the tracker sees: ``video`` (default) the preprocessed frames
+of the H.264 reference video, as a user's job has them; ``lossless`` the rendered RGBA
+frames of the dataset (``ref_rgba/``) through the same crop and resize, with the same masks;
+``lossless420`` those with their chroma halved and restored as yuv420p does, without the
+codec. The difference between them is what the video's encoding costs the tracks (JSON rows
+carry ``input``).
+
 Targets (issue 20, 256²): epe_first4 <= 1 px, epe_clip <= 2.5 px and epe_peak <= 2.5 px,
 occl_flag >= 0.9, for the default method on every scene.
 
     .venv/bin/python bench/tracks.py [--scenes bend,turn] [--methods default,dis_plain]
-        [--res 256] [--frames 16] [--workdir DIR] [--json PATH]
+        [--res 256] [--frames 16] [--input video|lossless|lossless420] [--workdir DIR]
+        [--json PATH]
 """
 
 from __future__ import annotations
@@ -85,6 +93,39 @@ def _prepare(scene: str, work: Path, args) -> tuple:
     cfg = preset("preview").with_overrides({"preprocess.resolution": args.res})
     run_pipeline(data / "ref.mp4", job, cfg, until="preprocess")
     return data, load_preprocess(job / "preprocess")
+
+
+INPUTS = ("video", "lossless", "lossless420")
+
+
+def lossless_frames(data: Path, pre, chroma420: bool = False) -> np.ndarray:
+    """The dataset's rendered RGBA reference frames on white, through the job's crop and
+    resize (``preprocess.crop_resize``): what the tracker would see without the video codec;
+    ``chroma420``: the chroma halved (area) and restored (bilinear) as yuv420p does."""
+    import cv2
+    import imageio.v3 as iio
+
+    from pipeline.stages.preprocess import crop_resize
+
+    rec = pre.record
+    out = []
+    for i in rec.frame_indices:
+        im = iio.imread(data / "ref_rgba" / f"frame_{i:04d}.png").astype(np.float32) / 255.0
+        a = im[..., 3]
+        rgb = im[..., :3] * a[..., None] + (1.0 - a[..., None])  # on white, as the video is
+        if chroma420:
+            h, w = a.shape
+            u8 = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+            ycc = cv2.cvtColor(u8, cv2.COLOR_RGB2YCrCb).astype(np.float32)
+            for c in (1, 2):
+                half = cv2.resize(ycc[..., c], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+                ycc[..., c] = cv2.resize(half, (w, h), interpolation=cv2.INTER_LINEAR)
+            u8 = np.clip(ycc + 0.5, 0, 255).astype(np.uint8)
+            rgb = cv2.cvtColor(u8, cv2.COLOR_YCrCb2RGB).astype(np.float32) / 255.0
+        prem = np.clip(rgb - (1.0 - a[..., None]), 0.0, 1.0)  # colour times alpha
+        box = (rec.crop_x0, rec.crop_y0, rec.crop_side)
+        out.append(crop_resize(prem, a, box, rec.resolution)[0])
+    return np.stack(out)
 
 
 def _truth(data: Path, pre, tracks) -> tuple[np.ndarray, np.ndarray]:
@@ -174,6 +215,7 @@ def main() -> int:
     ap.add_argument("--methods", default=",".join(DEFAULT_METHODS), help=f"of {', '.join(METHODS)}")
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--input", choices=INPUTS, default="video", help="the frames tracked")
     ap.add_argument("--workdir", type=Path)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
@@ -189,14 +231,18 @@ def main() -> int:
     rows = []
     for scene in args.scenes.split(","):
         data, pre = _prepare(scene, work, args)
+        frames = pre.frames.rgb
+        if args.input != "video":
+            frames = lossless_frames(data, pre, chroma420=args.input == "lossless420")
         for m in methods:
             params = track_params(base.model_copy(update=METHODS[m]))
             t0 = time.perf_counter()
-            tr = track_points(pre.frames.rgb, pre.frames.masks, params)
+            tr = track_points(frames, pre.frames.masks, params)
             secs = time.perf_counter() - t0
             xy, vis = _truth(data, pre, tr)
             row = {"scene": scene, "method": m, **score(tr, xy, vis), "seconds": round(secs, 2)}
             row["params"] = METHODS[m]
+            row["input"] = args.input
             rows.append(row)
             print(_fmt(row), flush=True)
             if args.json:

@@ -58,7 +58,8 @@ consistency, track loss, edge strain (ARAP and strain robust, Cauchy at 0.3), de
 node rotations about the mesh centre),
 pivot_node (each node's rotation about the node itself, the default before 2026-12-22,
 dynamic.rotation_pivot=node), tracks_unfilled (the tracker before 2026-12-22: flow on the
-frames as they are, each step started from zero), mask_coarse (an extra mask L2 on alpha
+frames as they are, each step started from zero), tracks_chroma_pca (the flow on the
+video's own unclipped chroma axis, tracks.image=chroma_pca), mask_coarse (an extra mask L2 on alpha
 and mask blurred at 2, 4, 8 px, dynamic.w_mask_coarse=500), track1e5 (half the track
 weight), ref3000 (RGB weight 3000), tracks_off (dynamic.tracks=false),
 strain_off (dynamic.w_strain=0), depth10 (a weak per-vertex depth-motion prior,
@@ -137,6 +138,7 @@ VARIANTS: dict[str, list[str]] = {
     "strain_ball6": ["dynamic.strain_radius=0.6"],
     # the tracker before 2026-12-22 (session 12): no backdrop fill, no constant-velocity start
     "tracks_unfilled": ["tracks.fill_background=false", "tracks.predict=false"],
+    "tracks_chroma_pca": ["tracks.image=chroma_pca"],
     "track1e5": ["dynamic.w_track=1e5"],  # half the track weight
     "ref3000": ["dynamic.w_ref=3000"],  # RGB weight between the preview's 1000 and the paper's 5000
     "mask_coarse": ["dynamic.w_mask_coarse=500"],  # pooled-mask L2 over 3 halvings

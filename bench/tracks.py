@@ -63,6 +63,7 @@ METHODS: dict[str, dict] = {
         "predict": False,
     },
     "dis_gray": {"image": "gray"},
+    "chroma_pca": {"image": "chroma_pca"},
     "no_anchor": {"anchor": False},
     "dis_medium": {"method": "dis_medium"},
     "rlof": {"method": "rlof"},

@@ -223,10 +223,12 @@ class TracksConfig(_Section):
         description="dense flow: DIS with fine settings (default, most accurate measured), "
         "DIS MEDIUM preset, RLOF, DeepFlow (slow) or Farneback",
     )
-    image: Literal["auto", "chroma", "gray"] = Field(
+    image: Literal["auto", "chroma", "gray", "chroma_pca"] = Field(
         "auto",
         description="what the flow sees: chroma (normalised chromaticity, blind to shading), "
-        "gray, or auto (chroma when the object has colour texture, else gray)",
+        "gray, auto (chroma when the object has colour texture, else gray), or chroma_pca "
+        "(the chroma on the video's own first principal colour axis, stretched to its range: "
+        "no clipping; measured, not the default: docs/tracks.md section 4)",
     )
     stride: int = Field(4, ge=1, le=64, description="seed grid spacing in working pixels")
     erode_px: int = Field(2, ge=0, le=32, description="seeds keep this far inside the mask")

@@ -11,12 +11,16 @@
 - ``deepflow``: DeepFlow (``cv2.optflow.createOptFlow_DeepFlow``, grey; slow);
 - ``farneback``: polynomial-expansion flow (``cv2.calcOpticalFlowFarneback``, grey).
 
-Inputs are float RGB in [0, 1] or uint8 RGB, [H, W, 3]. ``docs/tracks.md`` has the measured
+The single-channel methods see ``flow_image(rgb, image)``: grey, the normalised chroma, or a
+:class:`ChromaMap` (the chroma on the first principal axis of a video's own chromaticity,
+stretched to its range: ``fit_chroma_map``). Inputs are float RGB in [0, 1] or uint8 RGB,
+[H, W, 3]. ``docs/tracks.md`` has the measured
 accuracy of each on the synthetic scenes (``bench/tracks.py``).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal, get_args
 
 import numpy as np
@@ -34,7 +38,7 @@ def to_uint8(rgb: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8))
 
 
-FlowImage = Literal["chroma", "gray", "auto"]
+FlowImage = Literal["chroma", "gray", "auto", "chroma_pca"]
 FLOW_IMAGES: tuple[str, ...] = get_args(FlowImage)
 
 
@@ -44,17 +48,58 @@ def to_gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(to_uint8(rgb), cv2.COLOR_RGB2GRAY)
 
 
+def _opponent(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two opponent axes of normalised chromaticity (r − g, (r + g − 2b) / 1.7)."""
+    f = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
+    c = f / (f.sum(-1, keepdims=True) + 1e-3)
+    return c[..., 0] - c[..., 1], (c[..., 0] + c[..., 1] - 2.0 * c[..., 2]) / 1.7
+
+
 def to_chroma(rgb: np.ndarray) -> np.ndarray:
     """One 8-bit channel of normalised chromaticity (r, g, b) / (r + g + b): a multiplicative
     change of brightness (shading under a light that does not move with the surface, a
     shadow, exposure) leaves it unchanged, so texture and not shading drives the flow.
     Two opponent axes (r − g and r + g − 2b, both in chromaticity) are summed; white and
-    grey map to 128."""
-    f = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
-    c = f / (f.sum(-1, keepdims=True) + 1e-3)
-    a = c[..., 0] - c[..., 1]
-    b = (c[..., 0] + c[..., 1] - 2.0 * c[..., 2]) / 1.7
+    grey map to 128. Saturated colours clip at 0 or 255 (22–33 % of the textured synthetic
+    objects' pixels): ``ChromaMap`` does not."""
+    a, b = _opponent(rgb)
     return np.clip(128.0 + 255.0 * (a + b), 0, 255).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class ChromaMap:
+    """One video's chroma channel: the opponent chromaticity (``_opponent``) projected on
+    ``axis`` and mapped from [lo, hi] to [8, 247] (fitted by ``fit_chroma_map``)."""
+
+    axis: tuple[float, float]
+    lo: float
+    hi: float
+
+    def apply(self, rgb: np.ndarray) -> np.ndarray:
+        a, b = _opponent(rgb)
+        proj = a * self.axis[0] + b * self.axis[1]
+        out = 8.0 + 239.0 * (proj - self.lo) / (self.hi - self.lo)
+        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def fit_chroma_map(rgb: np.ndarray, masks: np.ndarray, quantile: float = 0.005) -> ChromaMap:
+    """The chroma map of a video (``rgb`` [T, H, W, 3], ``masks`` [T, H, W]): the first
+    principal axis of the object's opponent chromaticity over all frames (the direction in
+    which its colours vary most), stretched so the ``quantile`` / 1 − ``quantile`` of the
+    projection land at 8 / 247; one map for all frames, so a colour keeps its level."""
+    inside = np.asarray(masks) > 0.5
+    if inside.sum() < 16:
+        raise TrackingError("the masks hold fewer than 16 object pixels: no chroma to fit")
+    a, b = _opponent(np.asarray(rgb))
+    x = np.stack([a[inside], b[inside]], 1).astype(np.float64)
+    xc = x - x.mean(0)
+    axis = np.linalg.eigh(xc.T @ xc)[1][:, -1]
+    axis = axis if axis.sum() >= 0 else -axis  # a fixed sign: the same video, the same map
+    proj = x @ axis
+    lo, hi = np.quantile(proj, [quantile, 1.0 - quantile])
+    if not hi - lo > 1e-6:
+        hi = lo + 1e-6
+    return ChromaMap((float(axis[0]), float(axis[1])), float(lo), float(hi))
 
 
 def choose_image(rgb: np.ndarray, mask: np.ndarray) -> str:
@@ -69,8 +114,10 @@ def choose_image(rgb: np.ndarray, mask: np.ndarray) -> str:
     return "chroma" if sc >= 0.5 * sg and sc >= 4.0 else "gray"
 
 
-def flow_image(rgb: np.ndarray, image: str) -> np.ndarray:
+def flow_image(rgb: np.ndarray, image: str | ChromaMap) -> np.ndarray:
     """The single 8-bit channel the flow methods see."""
+    if isinstance(image, ChromaMap):
+        return image.apply(rgb)
     if image == "chroma":
         return to_chroma(rgb)
     if image == "gray":
@@ -112,11 +159,12 @@ def dense_flow(
     b: np.ndarray,
     method: FlowMethod = "dis",
     init: np.ndarray | None = None,
-    image: str = "gray",
+    image: str | ChromaMap = "gray",
 ) -> np.ndarray:
     """Flow from frame ``a`` to frame ``b`` (float32 [H, W, 2]); ``init`` is an initial flow
-    (used by ``dis`` only; the other methods ignore it); ``image``: ``gray`` or ``chroma``
-    (the channel the single-channel methods see; ``rlof`` takes colour as is)."""
+    (used by ``dis`` only; the other methods ignore it); ``image``: ``gray``, ``chroma`` or a
+    ``ChromaMap`` (the channel the single-channel methods see; ``rlof`` takes colour as
+    is)."""
     import cv2
 
     if a.shape != b.shape or a.ndim != 3 or a.shape[2] != 3:

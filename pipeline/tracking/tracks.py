@@ -40,10 +40,12 @@ from pipeline.tracking.errors import TrackingError
 from pipeline.tracking.flow import (
     FLOW_IMAGES,
     FLOW_METHODS,
+    ChromaMap,
     FlowImage,
     FlowMethod,
     choose_image,
     dense_flow,
+    fit_chroma_map,
     sample_bilinear,
 )
 
@@ -53,7 +55,8 @@ class TrackParams:
     """How tracks are made (the tracks stage builds this from ``TracksConfig``)."""
 
     method: FlowMethod = "dis"
-    image: FlowImage = "auto"  # the channel the flow sees (flow.choose_image for auto)
+    image: FlowImage = "auto"  # the flow's channel (flow.choose_image for auto; chroma_pca:
+    # flow.fit_chroma_map on this video)
     stride: int = 4  # seed spacing (px)
     erode_px: int = 2  # seeds and live tracks stay this far inside the mask
     fb_abs: float = 1.0  # forward-backward threshold (px) ...
@@ -197,7 +200,11 @@ def track_points(
     if not 0 <= ref_frame < T:
         raise TrackingError(f"ref_frame must be in [0, {T}), got {ref_frame}")
     p = params
-    image = choose_image(rgb[ref_frame], masks[ref_frame]) if p.image == "auto" else p.image
+    image: str | ChromaMap = p.image
+    if p.image == "auto":
+        image = choose_image(rgb[ref_frame], masks[ref_frame])
+    elif p.image == "chroma_pca":
+        image = fit_chroma_map(rgb, masks)
 
     plain: dict[tuple[int, int], np.ndarray] = {}  # flows without an initial field
     seen = rgb

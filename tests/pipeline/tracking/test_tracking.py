@@ -194,3 +194,46 @@ def test_bad_inputs_name_the_argument():
         TrackParams(stride=0)
     with pytest.raises(TrackingError, match="method"):
         TrackParams(method="x")  # type: ignore[arg-type]
+
+
+def test_chroma_map_follows_the_video_colour_axis_and_does_not_clip():
+    from pipeline.tracking.flow import _opponent, fit_chroma_map, to_chroma
+
+    rng = np.random.default_rng(3)
+    # saturated reds to greens (r - g varies, b fixed): the old channel clips most of them
+    t = rng.uniform(0, 1, (2, 32, 32, 1)).astype(np.float32)
+    rgb = np.concatenate([0.9 * t, 0.9 * (1 - t), np.full_like(t, 0.05)], -1)
+    masks = np.ones((2, 32, 32), np.float32)
+    masks[:, :4] = 0  # outside: not fitted
+    rgb[:, :4] = [0.0, 0.0, 1.0]
+    cmap = fit_chroma_map(rgb, masks)
+    a, b = _opponent(rgb[masks > 0.5])
+    x = np.stack([a, b], 1)
+    xc = x - x.mean(0)
+    ref_axis = np.linalg.eigh(xc.T @ xc)[1][:, -1]
+    assert abs(float(np.dot(cmap.axis, ref_axis))) == pytest.approx(1.0, abs=1e-6)
+    out = cmap.apply(rgb)[masks > 0.5]
+    old = to_chroma(rgb)[masks > 0.5]
+    assert ((old == 0) | (old == 255)).mean() > 0.2  # the fixed scale saturates
+    assert ((out == 0) | (out == 255)).mean() == 0.0
+    assert out.min() <= 12 and out.max() >= 243  # the video's range fills the 8 bits
+    # the level is a monotone function of the projection (same colour, same level)
+    proj = x @ np.asarray(cmap.axis)
+    order = np.argsort(proj)
+    assert np.all(np.diff(out[order].astype(int)) >= 0)
+    with pytest.raises(TrackingError, match="16 object pixels"):
+        fit_chroma_map(rgb, np.zeros_like(masks))
+
+
+def test_tracks_of_a_known_translation_are_exact_on_the_chroma_map():
+    step = (1.3, -0.7)
+    rgb, masks = _translation_clip(8, step)
+    tr = track_points(rgb, masks, TrackParams(image="chroma_pca", stride=6, reseed=False))
+    ref = tr.start == 0
+    assert ref.sum() > 60
+    for t in range(1, 8):
+        vis = tr.visible[t] & ref
+        assert vis.mean() > 0.8 * ref.mean()
+        err = np.linalg.norm(tr.xy[t, vis] - (tr.xy[0, vis] + np.array(step) * t), axis=-1)
+        assert np.median(err) <= 0.25, (t, float(np.median(err)))
+        assert np.percentile(err, 90) <= 0.5

@@ -113,8 +113,9 @@ def lossless_frames(data: Path, pre, chroma420: bool = False) -> np.ndarray:
     for i in rec.frame_indices:
         im = iio.imread(data / "ref_rgba" / f"frame_{i:04d}.png").astype(np.float32) / 255.0
         a = im[..., 3]
-        rgb = im[..., :3] * a[..., None] + (1.0 - a[..., None])  # on white, as the video is
-        if chroma420:
+        prem = im[..., :3] * a[..., None]  # colour times alpha
+        if chroma420:  # on white, as the video is, through 4:2:0 chroma, and back
+            rgb = prem + (1.0 - a[..., None])
             h, w = a.shape
             u8 = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
             ycc = cv2.cvtColor(u8, cv2.COLOR_RGB2YCrCb).astype(np.float32)
@@ -123,7 +124,7 @@ def lossless_frames(data: Path, pre, chroma420: bool = False) -> np.ndarray:
                 ycc[..., c] = cv2.resize(half, (w, h), interpolation=cv2.INTER_LINEAR)
             u8 = np.clip(ycc + 0.5, 0, 255).astype(np.uint8)
             rgb = cv2.cvtColor(u8, cv2.COLOR_YCrCb2RGB).astype(np.float32) / 255.0
-        prem = np.clip(rgb - (1.0 - a[..., None]), 0.0, 1.0)  # colour times alpha
+            prem = np.clip(rgb - (1.0 - a[..., None]), 0.0, 1.0)
         box = (rec.crop_x0, rec.crop_y0, rec.crop_side)
         out.append(crop_resize(prem, a, box, rec.resolution)[0])
     return np.stack(out)

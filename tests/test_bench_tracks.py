@@ -25,8 +25,8 @@ def test_lossless_frames_match_the_preprocessed_video(bench, tmp_path):
     pre = load_preprocess(tmp_path / "job" / "preprocess")
     assert bench.INPUTS == ("video", "lossless", "lossless420")
     video = pre.frames.rgb
-    for chroma420 in (False, True):
-        frames = bench.lossless_frames(data, pre, chroma420=chroma420)
+    made = {c: bench.lossless_frames(data, pre, chroma420=c) for c in (False, True)}
+    for frames in made.values():
         assert frames.shape == video.shape and frames.dtype == np.float32
         diff = np.abs(frames - video)
         # the same pixels: only the codec's error (a 1-px shift of the crop would leave
@@ -36,5 +36,5 @@ def test_lossless_frames_match_the_preprocessed_video(bench, tmp_path):
         a, b = frames.min(-1) < 0.9, video.min(-1) < 0.9
         iou = (a & b).sum() / (a | b).sum()
         assert iou > 0.95, iou
-    shifted = np.roll(bench.lossless_frames(data, pre), 1, axis=2)
-    assert np.abs(shifted - video).mean() > 2 * np.abs(frames - video).mean()
+    shifted = np.roll(made[False], 1, axis=2)
+    assert np.abs(shifted - video).mean() > 2 * np.abs(made[True] - video).mean()

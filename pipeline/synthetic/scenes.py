@@ -412,20 +412,22 @@ class WaveScene(SyntheticScene):
         x = np.clip(x, -1.0, 1.0)
         return 0.5 * (x + 1.0) + np.sin(np.pi * x) / (2.0 * np.pi)
 
+    def _bump(self, tau: float) -> tuple[float, float, float]:
+        """(total turn so far, half-width, centre) of the bump at tau."""
+        tau = _check_tau(tau)
+        a = self.max_turn * float(smoothstep(np.array(tau / 0.25)))
+        return a, self.bump_halfwidth, self.bump_centre(tau)
+
     def turn_angle(self, y: np.ndarray | float, tau: float) -> np.ndarray:
         """Cross-section rotation theta (radians) at rest height y: the curvature
         integrated from the fixed centre slice y = 0."""
-        tau = _check_tau(tau)
-        a = self.max_turn * float(smoothstep(np.array(tau / 0.25)))
-        w, c = self.bump_halfwidth, self.bump_centre(tau)
+        a, w, c = self._bump(tau)
         y = np.asarray(y, dtype=np.float64)
         return a * (self._window_cdf((y - c) / w) - self._window_cdf(np.array(-c / w)))
 
     def curvature(self, y: np.ndarray | float, tau: float) -> np.ndarray:
         """d theta / dy at rest height y."""
-        tau = _check_tau(tau)
-        a = self.max_turn * float(smoothstep(np.array(tau / 0.25)))
-        w, c = self.bump_halfwidth, self.bump_centre(tau)
+        a, w, c = self._bump(tau)
         x = (np.asarray(y, dtype=np.float64) - c) / w
         return np.where(np.abs(x) <= 1.0, a / w * np.cos(0.5 * np.pi * x) ** 2, 0.0)
 
@@ -441,11 +443,11 @@ class WaveScene(SyntheticScene):
 
     def _field(self, p, tau):
         s = p[:, 1]
+        if _check_tau(tau) == 0.0:  # the rest pose exactly (the integrated line is not)
+            return np.broadcast_to(np.eye(3), (len(s), 3, 3)).copy(), np.zeros_like(p)
         R = rot_z(-self.turn_angle(s, tau))
         cx, cy = self._centreline(tau)
         c = np.stack([np.interp(s, self._grid, cx), np.interp(s, self._grid, cy), 0 * s], 1)
-        if _check_tau(tau) == 0.0:  # the rest pose exactly
-            return np.broadcast_to(np.eye(3), (len(s), 3, 3)).copy(), np.zeros_like(p)
         t = c - R[:, :, 1] * s[:, None]  # c(y) - R @ (0, y, 0)
         return R, t
 
